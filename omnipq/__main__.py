@@ -1,0 +1,3 @@
+from omnipq.cli import main
+
+raise SystemExit(main())

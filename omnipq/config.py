@@ -1,0 +1,337 @@
+"""One typed config tree, loaded from the TOML files in ``jobs/``.
+
+Every section is a plain frozen dataclass; each builder takes only its own
+section. Unknown keys and wrongly typed values are errors that name the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+class ConfigError(ValueError):
+    """A job file that does not match the config tree."""
+
+
+@dataclass(frozen=True)
+class SetAbstractionConfig:
+    """One PointNet++ set-abstraction level."""
+
+    num_centers: int
+    radius: float
+    num_neighbors: int
+    mlp: tuple[int, ...]  # output widths; the input width is implied by the level below
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The PQ-Transformer layout branch. ``preset`` picks the defaults (``small`` or ``paper``);
+    any other key given in the job file overrides the preset."""
+
+    preset: str = "small"
+    num_points: int = 4096
+    set_abstraction: tuple[SetAbstractionConfig, ...] = ()
+    fp_channels: int = 128  # channels of the seed features after feature propagation
+    num_proposals: int = 64
+    d_model: int = 128
+    num_layers: int = 3
+    num_heads: int = 4
+    ffn_dim: int = 256
+    dropout: float = 0.1
+
+
+def model_preset(name: str) -> dict:
+    """The keys of a named model preset (see ``omnipq model-info`` for parameter counts)."""
+    match name:
+        case "paper":
+            # The reference sizes (reference notes: PQ-Transformer layout branch).
+            return dict(
+                num_points=40000,
+                set_abstraction=(
+                    SetAbstractionConfig(2048, 0.2, 64, (128, 128, 256)),
+                    SetAbstractionConfig(1024, 0.4, 32, (256, 256, 512)),
+                    SetAbstractionConfig(512, 0.8, 16, (256, 256, 512)),
+                    SetAbstractionConfig(256, 1.2, 16, (256, 256, 512)),
+                ),
+                fp_channels=288,
+                num_proposals=256,
+                d_model=288,
+                num_layers=6,
+                num_heads=8,
+                ffn_dim=2048,
+                dropout=0.1,
+            )
+        case "small":
+            # Sized to train at a few scans per second on a 2-core CPU.
+            return dict(
+                num_points=4096,
+                set_abstraction=(
+                    SetAbstractionConfig(1024, 0.2, 16, (32, 32, 64)),
+                    SetAbstractionConfig(512, 0.4, 16, (64, 64, 128)),
+                    SetAbstractionConfig(256, 0.8, 16, (128, 128, 128)),
+                    SetAbstractionConfig(128, 1.2, 16, (128, 128, 128)),
+                ),
+                fp_channels=128,
+                num_proposals=64,
+                d_model=128,
+                num_layers=3,
+                num_heads=4,
+                ffn_dim=256,
+                dropout=0.1,
+            )
+        case _:
+            raise ConfigError(f"model.preset: unknown preset {name!r} (known: 'small', 'paper')")
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """The paper's Sec. III-A / IV-A data transformation."""
+
+    flip: bool = True  # flip along x and along y, p = 0.5 each
+    rotate: bool = True  # random multiple of 90 deg plus U[-max_jitter_deg, max_jitter_deg]
+    max_jitter_deg: float = 5.0
+    scale: bool = True
+    scale_min: float = 0.85
+    scale_max: float = 1.15
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the scans come from. Paths are local folders or ``s3://bucket/prefix``."""
+
+    train: str = "data/synth-scannet/train"
+    val: str = "data/synth-scannet/val"
+    unlabelled: str = ""  # empty: the rest of ``train`` (semi) or nothing (supervised)
+    labelled_fraction: float = 1.0  # first int(N * p) scans of the sorted train ids
+    max_val_scans: int = 0  # 0 = all
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW + per-iteration cosine schedule (reference learning rates)."""
+
+    lr: float = 2e-3
+    decoder_lr: float = 1e-4
+    weight_decay: float = 5e-4
+    grad_clip: float = 0.1
+    warmup_steps: int = 0
+    min_lr_ratio: float = 0.01
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """The reference supervised layout loss."""
+
+    positive_radius: float = 0.3
+    negative_radius: float = 0.6
+    score_class_weights: tuple[float, float] = (0.4, 0.6)
+    score_weight: float = 0.5
+
+
+@dataclass(frozen=True)
+class SemiConfig:
+    """Quad Mean Teacher (Sec. III-A) and Gamma Mixture Filtering (Sec. III-B)."""
+
+    method: str = "supervised"  # supervised | qmt | gmf | qmt_gmf
+    ema_max_momentum: float = 0.999  # momentum = min(1 - 1/(step+1), this)
+    qmt_weight: float = 0.05
+    qmt_rampup_steps: int = 1000  # SESS sigmoid ramp-up exp(-5 (1 - t)^2)
+    qmt_plain: bool = False  # all confidences 1: the Mean Teacher ablation (Table 4)
+    gmf_weight: float = 5e-4
+    gmf_filter: str = "mixture"  # mixture | fixed (the epsilon_D ablation, Table 5)
+    gmf_epsilon: float = 0.2
+    gmf_min_score: float = 0.1
+    gmf_num_candidates: int = 10000
+    gmf_min_points: int = 300
+    gmf_num_size_samples: int = 16  # K_s
+    gmf_async: bool = False  # True: refits come from the pool, keyed by scan and teacher step
+    unlabelled_per_batch: int = 0  # 0: same as the labelled batch size
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """The layout F1 protocol."""
+
+    nms_iou: float = 0.25
+    score_threshold: float = 0.5
+    corner_tolerance: float = 0.4
+    wall_thickness: float = 0.1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The loop."""
+
+    num_steps: int = 1000
+    batch_size: int = 4
+    eval_every: int = 250
+    checkpoint_every: int = 250
+    log_every: int = 10
+    seed: int = 0
+    num_threads: int = 0  # 0: torch default
+    device: str = "auto"  # auto | cpu | cuda
+
+
+@dataclass(frozen=True)
+class RayConfig:
+    """The distributed service (only read by ``omnipq.distributed``)."""
+
+    address: str = ""  # empty: start or join a local cluster
+    num_workers: int = 2
+    use_gpu: bool = False
+    cpus_per_worker: float = 0.5
+    cpus_per_data_task: float = 0.5
+    num_gmf_actors: int = 1
+    cpus_per_gmf_actor: float = 0.25
+    gmf_queue_size: int = 8
+    gmf_timeout_s: float = 30.0
+    max_failures: int = 2
+    num_checkpoints_to_keep: int = 2
+    storage_path: str = ""  # empty: <run.out_dir>/ray
+    object_store_memory_mb: int = 0  # 0: Ray's default
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    name: str = "run"
+    out_dir: str = "runs"
+
+
+@dataclass(frozen=True)
+class JobConfig:
+    """The whole job file."""
+
+    run: RunConfig = field(default_factory=RunConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    semi: SemiConfig = field(default_factory=SemiConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    ray: RayConfig = field(default_factory=RayConfig)
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.run.out_dir) / self.run.name
+
+
+def _coerce(value, annotation, where: str):
+    origin = typing.get_origin(annotation)
+    if dataclasses.is_dataclass(annotation):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
+        return _build(annotation, value, where)
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"{where}: union types are not supported in the config tree")
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported type {annotation}")
+
+
+def _build(cls, values: dict, where: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ConfigError(f"{where or 'top level'}: unknown key(s) {unknown}; known: {sorted(names)}")
+    values = dict(values)
+    if cls is ModelConfig:
+        values = {**model_preset(values.get("preset", "small")), **values}
+    kwargs = {}
+    for name, value in values.items():
+        kwargs[name] = _coerce(value, hints[name], f"{where}.{name}" if where else name)
+    return cls(**kwargs)
+
+
+def config_from_dict(values: dict) -> JobConfig:
+    """Build and validate a :class:`JobConfig` from nested plain values."""
+    config = _build(JobConfig, values, "")
+    validate_config(config)
+    return config
+
+
+def load_config(path: str | Path, overrides: dict | None = None) -> JobConfig:
+    """Read a job TOML file; ``overrides`` (nested dict) win over the file."""
+    path = Path(path)
+    try:
+        values = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such job file") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    if overrides:
+        values = merge_dicts(values, overrides)
+    try:
+        return config_from_dict(values)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
+
+
+def merge_dicts(base: dict, override: dict) -> dict:
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge_dicts(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def config_to_dict(config) -> dict:
+    """Plain nested values (tuples as lists), e.g. to store beside a result."""
+    return _plain(dataclasses.asdict(config))
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def validate_config(config: JobConfig) -> None:
+    """Cross-field checks that a type alone cannot express."""
+    methods = ("supervised", "qmt", "gmf", "qmt_gmf")
+    if config.semi.method not in methods:
+        raise ConfigError(f"semi.method: {config.semi.method!r} is not one of {methods}")
+    if config.semi.gmf_filter not in ("mixture", "fixed"):
+        raise ConfigError(f"semi.gmf_filter: {config.semi.gmf_filter!r} is not 'mixture' or 'fixed'")
+    if not 0.0 < config.data.labelled_fraction <= 1.0:
+        raise ConfigError("data.labelled_fraction: must be in (0, 1]")
+    if config.train.device not in ("auto", "cpu", "cuda"):
+        raise ConfigError(f"train.device: {config.train.device!r} is not auto, cpu or cuda")
+    if not config.model.set_abstraction:
+        raise ConfigError("model.set_abstraction: at least one level is needed")
+    if config.model.d_model % config.model.num_heads:
+        raise ConfigError("model.d_model must be divisible by model.num_heads")

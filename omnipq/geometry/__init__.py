@@ -1,0 +1,1 @@
+"""Pure geometry on numpy arrays and torch tensors: quads, boxes, transforms."""

@@ -1,0 +1,1 @@
+"""omnipq.monitoring"""

@@ -1,0 +1,31 @@
+"""What the training loops tell a monitoring backend (Prometheus locally, Ray metrics in workers)."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from omnipq.training.records import StepMetrics
+
+
+class MetricsSink(Protocol):
+    def observe_step(self, metrics: StepMetrics, step_seconds: float, data_wait_seconds: float) -> None:
+        """After every optimizer step."""
+
+    def observe_checkpoint(self, seconds: float) -> None:
+        """After a checkpoint was written."""
+
+    def observe_gmf(self, queue_depth: int, latency_seconds: float | None) -> None:
+        """After the pseudo-label pool was polled."""
+
+
+class NullSink:
+    """The sink used when monitoring is off."""
+
+    def observe_step(self, metrics: StepMetrics, step_seconds: float, data_wait_seconds: float) -> None:
+        pass
+
+    def observe_checkpoint(self, seconds: float) -> None:
+        pass
+
+    def observe_gmf(self, queue_depth: int, latency_seconds: float | None) -> None:
+        pass

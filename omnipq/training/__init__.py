@@ -1,0 +1,1 @@
+"""The train step shared by every mode, the local single-process loop, checkpoints."""
