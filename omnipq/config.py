@@ -208,7 +208,7 @@ class JobConfig:
     """The whole job file."""
 
     run: RunConfig = field(default_factory=RunConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
+    model: ModelConfig = field(default_factory=lambda: ModelConfig(**model_preset("small")))
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -225,6 +225,8 @@ class JobConfig:
 def _coerce(value, annotation, where: str):
     origin = typing.get_origin(annotation)
     if dataclasses.is_dataclass(annotation):
+        if isinstance(value, annotation):
+            return value
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
         return _build(annotation, value, where)
