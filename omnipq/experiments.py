@@ -1,0 +1,315 @@
+"""The resumable experiment grid of the paper's Tables 1-5, on the embedded benchmark.
+
+A *cell* is one training run (setting x method x label fraction x seed). Each
+finished cell is stored as ``<out>/<cell>/result.json`` with its full config and
+its final validation metrics; a rerun skips finished cells, so the grid can be
+computed in several sittings (``--max-hours`` bounds one sitting).
+
+Settings:
+- ``semi``: labelled = first int(N p) sorted ids of the synthetic scannet-like
+  train split, unlabelled = the rest, test on the scannet-like val split.
+- ``omni``: labelled = all of the scannet-like train split, unlabelled = the
+  arkit-like train split, test on the arkit-like val split.
+- ``ablation``: the 10 % semi cell with one component changed (plain Mean
+  Teacher, fixed epsilon filter, transforms off).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import statistics
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from omnipq.config import config_to_dict, load_config, merge_dicts
+
+log = logging.getLogger(__name__)
+
+METHODS = ("supervised", "qmt", "gmf", "qmt_gmf")
+ABLATIONS = {
+    # name: (method, overrides) -- Tables 3-5 of the paper
+    "mt_plain": ("qmt", {"semi": {"qmt_plain": True}}),
+    "gmf_fixed_epsilon": ("gmf", {"semi": {"gmf_filter": "fixed"}}),
+    "qmt_gmf_no_transforms": (
+        "qmt_gmf",
+        {"data": {"augment": {"flip": False, "rotate": False, "scale": False}}},
+    ),
+}
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """What to run; read from a grid TOML file (see ``benchmarks/grids/``)."""
+
+    base_job: str
+    num_steps: int
+    seeds: tuple[int, ...]
+    fractions: tuple[float, ...]
+    methods: tuple[str, ...]
+    omni_methods: tuple[str, ...]
+    ablations: tuple[str, ...]
+    ablation_fraction: float
+    data_root: str
+    data_seed: int
+    num_scannet_train: int
+    num_scannet_val: int
+    num_arkit_train: int
+    num_arkit_val: int
+    overrides: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Cell:
+    setting: str  # semi | omni | ablation
+    method: str
+    fraction: float
+    seed: int
+    variant: str = ""  # ablation name
+
+    @property
+    def name(self) -> str:
+        label = self.variant or self.method
+        return f"{self.setting}-{label}-p{self.fraction:g}-s{self.seed}"
+
+
+def load_grid(path: str | Path) -> GridSpec:
+    values = tomllib.loads(Path(path).read_text())
+    grid, data = values.get("grid", {}), values.get("data", {})
+    return GridSpec(
+        base_job=grid["base_job"],
+        num_steps=int(grid["num_steps"]),
+        seeds=tuple(grid.get("seeds", [0, 1, 2])),
+        fractions=tuple(float(f) for f in grid.get("fractions", [0.1])),
+        methods=tuple(grid.get("methods", METHODS)),
+        omni_methods=tuple(grid.get("omni_methods", ("supervised", "qmt_gmf"))),
+        ablations=tuple(grid.get("ablations", ())),
+        ablation_fraction=float(grid.get("ablation_fraction", 0.1)),
+        data_root=data.get("root", "data/experiments"),
+        data_seed=int(data.get("seed", 1000)),
+        num_scannet_train=int(data.get("num_scannet_train", 200)),
+        num_scannet_val=int(data.get("num_scannet_val", 50)),
+        num_arkit_train=int(data.get("num_arkit_train", 200)),
+        num_arkit_val=int(data.get("num_arkit_val", 50)),
+        overrides=values.get("overrides", {}),
+    )
+
+
+def grid_cells(spec: GridSpec) -> list[Cell]:
+    """The cells in the order they should be computed: the 10 % row and omni first."""
+    priority = sorted(spec.fractions, key=lambda f: (abs(f - 0.1) > 1e-9, f))
+    cells: list[Cell] = []
+    for fraction in priority[:1]:
+        cells += [Cell("semi", m, fraction, s) for s in spec.seeds for m in spec.methods]
+    cells += [Cell("omni", m, 1.0, s) for s in spec.seeds for m in spec.omni_methods]
+    for fraction in priority[1:]:
+        cells += [Cell("semi", m, fraction, s) for s in spec.seeds for m in spec.methods]
+    for name in spec.ablations:
+        method, _ = ABLATIONS[name]
+        cells += [Cell("ablation", method, spec.ablation_fraction, s, name) for s in spec.seeds]
+    return cells
+
+
+def dataset_folders(spec: GridSpec) -> dict[str, str]:
+    root = Path(spec.data_root)
+    return {
+        "scannet_train": str(root / "synth-scannet" / "train"),
+        "scannet_val": str(root / "synth-scannet" / "val"),
+        "arkit_train": str(root / "synth-arkit" / "train"),
+        "arkit_val": str(root / "synth-arkit" / "val"),
+    }
+
+
+def ensure_datasets(spec: GridSpec) -> dict[str, str]:
+    """Generate the benchmark splits if missing (deterministic per ``data.seed``)."""
+    from omnipq.data.synth import synthesize_dataset
+
+    folders = dataset_folders(spec)
+    plan = {
+        "scannet_train": ("scannet", spec.num_scannet_train, spec.data_seed),
+        "scannet_val": ("scannet", spec.num_scannet_val, spec.data_seed + 1),
+        "arkit_train": ("arkit", spec.num_arkit_train, spec.data_seed + 2),
+        "arkit_val": ("arkit", spec.num_arkit_val, spec.data_seed + 3),
+    }
+    for key, (domain, count, seed) in plan.items():
+        folder = Path(folders[key])
+        if folder.is_dir() and len(list(folder.glob("*.npz"))) >= count:
+            continue
+        log.info("generating %d %s scans into %s", count, domain, folder)
+        synthesize_dataset(domain, count, seed, str(folder), progress=False)
+    return folders
+
+
+def cell_overrides(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Path) -> dict:
+    """The job-file overrides that turn the base job into this cell."""
+    if cell.setting == "omni":
+        data = {
+            "train": folders["scannet_train"],
+            "unlabelled": folders["arkit_train"] if cell.method != "supervised" else "",
+            "val": folders["arkit_val"],
+            "labelled_fraction": 1.0,
+        }
+    else:
+        data = {
+            "train": folders["scannet_train"],
+            "unlabelled": "",
+            "val": folders["scannet_val"],
+            "labelled_fraction": cell.fraction,
+        }
+    overrides = {
+        "run": {"name": cell.name, "out_dir": str(out)},
+        "data": data,
+        "semi": {"method": cell.method},
+        "train": {"seed": cell.seed, "num_steps": spec.num_steps},
+    }
+    overrides = merge_dicts(overrides, spec.overrides)
+    if cell.variant:
+        overrides = merge_dicts(overrides, ABLATIONS[cell.variant][1])
+    return overrides
+
+
+def run_cell(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Path) -> dict:
+    from omnipq.training.local import train_local
+
+    config = load_config(spec.base_job, cell_overrides(cell, spec, folders, out))
+    started = time.time()
+    summary = train_local(config, resume=True)
+    result = {
+        "cell": cell.name,
+        "setting": cell.setting,
+        "method": cell.method,
+        "variant": cell.variant,
+        "fraction": cell.fraction,
+        "seed": cell.seed,
+        "config": config_to_dict(config),
+        "summary": summary,
+        "wall_seconds": time.time() - started,
+        "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    path = out / cell.name / "result.json"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=2, default=float))
+    tmp.replace(path)
+    return result
+
+
+def load_results(out: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(out.glob("*/result.json"))]
+
+
+def final_f1(result: dict, key: str = "f1") -> float:
+    return float(result["summary"]["final_eval"][key])
+
+
+def summarize(results: list[dict], spec: GridSpec) -> dict:
+    """The machine-readable table (``benchmarks/results/semi.json``)."""
+    table: dict = {"fractions": {}, "omni": {}, "ablations": {}, "strict": {"fractions": {}}}
+    for r in results:
+        if r["setting"] == "semi":
+            key = f"{r['fraction']:g}"
+            table["fractions"].setdefault(key, {}).setdefault(r["method"], []).append(final_f1(r))
+            strict = table["strict"]["fractions"].setdefault(key, {})
+            strict.setdefault(r["method"], []).append(final_f1(r, "strict_f1"))
+        elif r["setting"] == "omni":
+            name = "labelled_only" if r["method"] == "supervised" else r["method"]
+            table["omni"].setdefault(name, []).append(final_f1(r))
+        else:
+            table["ablations"].setdefault(r["variant"], []).append(final_f1(r))
+    table["num_steps"] = spec.num_steps
+    return table
+
+
+def _cell_text(values: list[float]) -> str:
+    if not values:
+        return "-"
+    median = statistics.median(values)
+    spread = (max(values) - min(values)) / 2
+    return f"{100 * median:.1f} ± {100 * spread:.1f} (n={len(values)})"
+
+
+def markdown_tables(table: dict, spec: GridSpec) -> str:
+    lines = [
+        f"F1 (%) under the standard protocol on the held-out val split; median over seeds ± half "
+        f"the range; {spec.num_steps} steps per run.",
+        "",
+        "| labelled | " + " | ".join(spec.methods) + " |",
+        "|---|" + "---|" * len(spec.methods),
+    ]
+    for key in sorted(table["fractions"], key=float):
+        row = table["fractions"][key]
+        lines.append(
+            f"| {float(key) * 100:g} % | " + " | ".join(_cell_text(row.get(m, [])) for m in spec.methods) + " |"
+        )
+    if table["omni"]:
+        lines += ["", "Omni-supervised (labelled scannet-like, unlabelled arkit-like, test arkit-like):", ""]
+        lines += ["| method | F1 |", "|---|---|"]
+        lines += [f"| {k} | {_cell_text(v)} |" for k, v in table["omni"].items()]
+    if table["ablations"]:
+        lines += ["", f"Ablations at {spec.ablation_fraction * 100:g} % labels:", ""]
+        lines += ["| variant | F1 |", "|---|---|"]
+        lines += [f"| {k} | {_cell_text(v)} |" for k, v in table["ablations"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def plot_fractions(table: dict, spec: GridSpec, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fractions = sorted(table["fractions"], key=float)
+    for method in spec.methods:
+        xs, ys = [], []
+        for key in fractions:
+            values = table["fractions"][key].get(method)
+            if values:
+                xs.append(100 * float(key))
+                ys.append(100 * statistics.median(values))
+        if xs:
+            ax.plot(xs, ys, marker="o", label=method)
+    ax.set_xlabel("labelled scans (%)")
+    ax.set_ylabel("F1 (%)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_summary(out: Path, spec: GridSpec, results_dir: Path) -> dict:
+    table = summarize(load_results(out), spec)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    (results_dir / "semi.json").write_text(json.dumps(table, indent=2))
+    (results_dir / "semi.md").write_text(markdown_tables(table, spec))
+    if table["fractions"]:
+        plot_fractions(table, spec, results_dir / "semi_f1_vs_fraction.png")
+    return table
+
+
+def run_experiment(args) -> int:
+    spec = load_grid(args.grid)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results_dir = out.parent
+    if not args.summarize:
+        folders = ensure_datasets(spec)
+        deadline = time.time() + args.max_hours * 3600
+        for cell in grid_cells(spec):
+            if args.only and args.only not in cell.name:
+                continue
+            if (out / cell.name / "result.json").exists():
+                log.info("skip %s (finished)", cell.name)
+                continue
+            if time.time() > deadline:
+                log.info("time budget of this sitting is spent; rerun to continue")
+                break
+            log.info("cell %s", cell.name)
+            result = run_cell(cell, spec, folders, out)
+            log.info("cell %s: F1 %.3f", cell.name, final_f1(result))
+            write_summary(out, spec, results_dir)
+    table = write_summary(out, spec, results_dir)
+    print(markdown_tables(table, spec))
+    return 0

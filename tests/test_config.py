@@ -1,0 +1,62 @@
+"""The config tree: presets, overrides, unknown keys and type errors."""
+
+import pytest
+
+from omnipq.config import (
+    ConfigError,
+    JobConfig,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    model_preset,
+)
+
+
+def test_default_job_uses_small_preset():
+    config = config_from_dict({})
+    assert config.model.num_points == model_preset("small")["num_points"]
+
+
+def test_paper_preset_matches_reference_sizes():
+    model = config_from_dict({"model": {"preset": "paper"}}).model
+    assert model.num_points == 40000
+    assert [sa.num_centers for sa in model.set_abstraction] == [2048, 1024, 512, 256]
+    assert [sa.radius for sa in model.set_abstraction] == [0.2, 0.4, 0.8, 1.2]
+    assert (model.d_model, model.num_layers, model.num_heads, model.num_proposals) == (288, 6, 8, 256)
+
+
+def test_override_wins_over_preset():
+    model = config_from_dict({"model": {"preset": "paper", "num_layers": 2}}).model
+    assert model.num_layers == 2 and model.d_model == 288
+
+
+def test_unknown_key_is_an_error_naming_it():
+    with pytest.raises(ConfigError, match="nsteps"):
+        config_from_dict({"train": {"nsteps": 3}})
+
+
+def test_wrong_type_is_an_error_naming_the_key():
+    with pytest.raises(ConfigError, match="train.num_steps"):
+        config_from_dict({"train": {"num_steps": "many"}})
+    with pytest.raises(ConfigError, match="semi.method"):
+        config_from_dict({"semi": {"method": "magic"}})
+
+
+def test_round_trip_through_plain_values():
+    config = config_from_dict({"semi": {"method": "qmt_gmf"}, "model": {"preset": "paper"}})
+    assert config_from_dict(config_to_dict(config)) == config
+
+
+def test_every_job_file_loads(tmp_path):
+    from pathlib import Path
+
+    jobs = sorted((Path(__file__).resolve().parents[1] / "jobs").glob("*.toml"))
+    for job in jobs:
+        assert isinstance(load_config(job), JobConfig)
+
+
+def test_bad_toml_names_the_file(tmp_path):
+    path = tmp_path / "broken.toml"
+    path.write_text("[train\nnum_steps = 3")
+    with pytest.raises(ConfigError, match="broken.toml"):
+        load_config(path)
