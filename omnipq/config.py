@@ -67,14 +67,16 @@ def model_preset(name: str) -> dict:
                 dropout=0.1,
             )
         case "small":
-            # Sized to train at a few scans per second on a 2-core CPU.
+            # Sized to train at a few scans per second on a 2-core CPU. 4096 points are ~10x
+            # sparser than the paper's 40k, so the radii grow ~sqrt(10)/1.5 (a 0.2 m ball would
+            # hold ~4 points) and the centre counts shrink; 256 seeds still give 8 per wall.
             return dict(
                 num_points=4096,
                 set_abstraction=(
-                    SetAbstractionConfig(1024, 0.2, 16, (32, 32, 64)),
-                    SetAbstractionConfig(512, 0.4, 16, (64, 64, 128)),
-                    SetAbstractionConfig(256, 0.8, 16, (128, 128, 128)),
+                    SetAbstractionConfig(512, 0.4, 16, (32, 32, 64)),
+                    SetAbstractionConfig(256, 0.8, 16, (64, 64, 128)),
                     SetAbstractionConfig(128, 1.2, 16, (128, 128, 128)),
+                    SetAbstractionConfig(64, 1.6, 16, (128, 128, 128)),
                 ),
                 fp_channels=128,
                 num_proposals=64,

@@ -1,0 +1,109 @@
+"""Train-step throughput of the shared ``train_step`` per method, and the data-feeding cost.
+
+Run: ``.venv/bin/python benchmarks/bench_train_step.py [--quick]``. One torch thread
+(the machine is shared); all methods measured side by side in one run on the same scans.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from omnipq.config import JobConfig, SemiConfig, TrainConfig
+from omnipq.data.synth import generate_room
+from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
+from omnipq.training.data import StepInputStream
+from omnipq.training.state import build_train_state, step_generator
+from omnipq.training.step import train_step
+
+METHODS = ("supervised", "qmt", "gmf", "qmt_gmf")
+
+
+def measure(method: str, scans, num_points: int, batch_size: int, num_steps: int) -> dict:
+    config = JobConfig(
+        semi=SemiConfig(method=method), train=TrainConfig(num_steps=1000, batch_size=batch_size)
+    )
+    config = replace(config, model=replace(config.model, num_points=num_points))
+    torch.manual_seed(0)
+    state = build_train_state(config, "cpu")
+    teacher = method != "supervised"
+    labelled = [s for s in scans if s.walls is not None]
+    unlabelled = [s.with_(walls=None) for s in scans[len(scans) // 2 :]]
+    stream = StepInputStream(
+        labelled,
+        unlabelled,
+        num_points=num_points,
+        batch_size=batch_size,
+        num_unlabelled=batch_size if teacher else 0,
+        with_teacher_view=teacher,
+        seed=0,
+        prefetch=False,
+    )
+    refiner, bank = InProcessRefiner(config.semi), PseudoLabelBank()
+    data_s, step_s = [], []
+    for step in range(num_steps + 1):  # the first step is warm-up, not timed
+        t0 = time.perf_counter()
+        inputs = stream.batch_at(step)
+        t1 = time.perf_counter()
+        train_step(state, inputs, config, refiner, bank, step_generator(0, step))
+        t2 = time.perf_counter()
+        if step:
+            data_s.append(t1 - t0)
+            step_s.append(t2 - t1)
+    scans_per_step = batch_size * (2 if teacher else 1)
+    return {
+        "method": method,
+        "scans_per_step": scans_per_step,
+        "data_s": float(np.median(data_s)),
+        "step_s": float(np.median(step_s)),
+        "scans_per_s": scans_per_step / float(np.median(step_s)),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    num_points = 2048 if args.quick else 4096
+    num_steps = 3 if args.quick else 8
+    batch_size = 2
+    rng = np.random.default_rng(0)
+    scans = [generate_room("scannet", rng, f"bench{i}") for i in range(6)]
+    rows = [measure(m, scans, num_points, batch_size, num_steps) for m in METHODS]
+    base = rows[0]["step_s"]
+    header = [
+        f"command: `{' '.join([os.path.basename(sys.executable)] + sys.argv)}`",
+        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}",
+        f"machine: {platform.platform()}, {os.cpu_count()} cpus, torch {torch.__version__}, "
+        "1 torch thread",
+        f"model: small preset, {num_points} points, batch {batch_size} labelled "
+        f"(+{batch_size} unlabelled for the semi methods), median of {num_steps} steps "
+        "after one warm-up",
+        "",
+        "| method | scans/step | data prep (s) | train step (s) | scans/s | step vs supervised |",
+        "|---|---|---|---|---|---|",
+    ]
+    lines = header + [
+        f"| {r['method']} | {r['scans_per_step']} | {r['data_s']:.3f} | {r['step_s']:.3f} | "
+        f"{r['scans_per_s']:.2f} | {r['step_s'] / base:.2f}x |"
+        for r in rows
+    ]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    out = Path(__file__).resolve().parent / "results" / "train_step.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()

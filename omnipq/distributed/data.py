@@ -1,0 +1,388 @@
+"""Ray Data pipelines: scan files -> decoded, validated, FPS-sampled views -> Train shards.
+
+The pool is streamed: files are read with ``read_binary_files(include_paths=True)``,
+decoded and preprocessed by Ray Data tasks with fractional CPUs, and handed to
+the Train workers through ``streaming_split(equal=True)`` (Train's ``DataConfig``).
+Nothing is materialised, so the pool may be larger than the object store.
+
+A bad file costs only itself: the decode task returns ``ok=False`` with the error,
+records the path in the run ledger, and the row is filtered out.
+
+Row schema after :func:`prepare_row` (K = ``model.num_points``, G = ``MAX_WALLS``):
+    scan_id: str; path: str; ok: bool; error: str;
+    student_points, teacher_points: (K, 3) float32;
+    student_normals, teacher_normals: (K, 3) float32;
+    walls: (G, 8) float32 zero-padded; num_walls: int (-1 when unlabelled).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import ray
+import ray.data
+import torch
+from ray.data.collate_fn import NumpyBatchCollateFn
+
+from omnipq.config import DataConfig, JobConfig, RayConfig
+from omnipq.data.batch import Batch
+from omnipq.data.scan import MAX_WALLS, WALL_DIM, ScanError
+from omnipq.training.data import split_labelled, uses_gmf, uses_teacher
+from omnipq.training.records import StepInputs
+
+log = logging.getLogger(__name__)
+
+LABELLED = "labelled"
+UNLABELLED = "unlabelled"
+
+
+# ---------------------------------------------------------------- which files
+
+
+class _ScanRef(NamedTuple):
+    """A file known only by its id and path (what :func:`split_labelled` sorts on)."""
+
+    scan_id: str
+    path: str
+
+
+def labelled_split(paths: Sequence[str], fraction: float) -> tuple[list[str], list[str]]:
+    """(labelled, rest) paths: the local mode's rule (:func:`split_labelled`, first
+    ``int(N * fraction)`` of the id-sorted scans), applied to file names before any decode."""
+    from omnipq.data.store import scan_id_from_source
+
+    refs = [_ScanRef(scan_id_from_source(p), p) for p in paths]
+    labelled, rest = split_labelled(refs, fraction)  # only reads ``.scan_id``
+    return [r.path for r in labelled], [r.path for r in rest]
+
+
+@dataclass(frozen=True)
+class ScanPools:
+    """File lists of one run (paths inside ``filesystem``, i.e. without ``s3://``).
+
+    Fields:
+        labelled: scans whose walls supervise the student.
+        unlabelled: scans used only through the teacher (may be empty).
+        filesystem: the fsspec filesystem for both (None: local).
+    """
+
+    labelled: list[str]
+    unlabelled: list[str]
+    filesystem: object | None
+
+
+def _inner_paths(location: str) -> tuple[list[str], object | None]:
+    from omnipq.data.store import list_scan_paths, resolve_location
+
+    fs, _ = resolve_location(location)
+    paths = [fs._strip_protocol(p) for p in list_scan_paths(location, fs)]
+    is_local = getattr(fs, "protocol", "file") in ("file", ("file", "local"))
+    return paths, (None if is_local else fs)
+
+
+def resolve_pools(config: DataConfig, semi_method: str) -> ScanPools:
+    """The labelled and unlabelled file lists of a job's data section.
+
+    ``unlabelled`` empty: the rest of ``train`` feeds the teacher in semi-supervised runs
+    and is dropped in supervised ones.
+    """
+    train_paths, fs = _inner_paths(config.train)
+    labelled, rest = labelled_split(train_paths, config.labelled_fraction)
+    if not labelled:
+        raise ValueError(
+            f"{config.train}: no labelled scans (labelled_fraction {config.labelled_fraction})"
+        )
+    if not uses_teacher(semi_method):
+        return ScanPools(labelled, [], fs)
+    if config.unlabelled:
+        unlabelled, fs_u = _inner_paths(config.unlabelled)
+        if (fs is None) != (fs_u is None):
+            raise ValueError("data.train and data.unlabelled must live on the same kind of store")
+        return ScanPools(labelled, unlabelled, fs)
+    return ScanPools(labelled, rest, fs)
+
+
+# ---------------------------------------------------------------- per-scan preprocessing
+
+
+def scan_seed(base_seed: int, scan_id: str, salt: int) -> int:
+    """A stable 63-bit seed for one scan's FPS start points (independent of the worker)."""
+    digest = hashlib.blake2b(f"{base_seed}:{scan_id}:{salt}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") >> 1
+
+
+def empty_row(path: str, num_points: int, error: str) -> dict:
+    """The row of a file that could not be used (same columns and shapes as a good one)."""
+    zeros = np.zeros((num_points, 3), np.float32)
+    return {
+        "scan_id": "",
+        "path": path,
+        "ok": False,
+        "error": error,
+        "student_points": zeros,
+        "has_normals": False,
+        "student_normals": zeros,
+        "teacher_points": zeros,
+        "teacher_normals": zeros,
+        "walls": np.zeros((MAX_WALLS, WALL_DIM), np.float32),
+        "num_walls": -1,
+    }
+
+
+def prepare_row(
+    row: dict, num_points: int, base_seed: int, drop_walls: bool, need_normals: bool, ledger=None
+) -> dict:
+    """Decode one file's bytes and sample the student and teacher views (CPU, in Ray Data).
+
+    Args:
+        row: ``{"bytes": file bytes, "path": path}`` from ``read_binary_files(include_paths=True)``.
+        num_points: K, the model's input size.
+        base_seed: the job seed; each scan's FPS seeds derive from it and the scan id.
+        drop_walls: True for the unlabelled pool (its walls, if any, must not supervise).
+        need_normals: estimate point normals when the file has none (GMF uses them).
+        ledger: a :class:`~omnipq.distributed.ledger.RunLedger` handle that counts bad files.
+    """
+    from omnipq.data.preprocess import ensure_normals, prepare_views
+    from omnipq.data.store import decode_scan
+
+    path = str(row["path"])
+    try:
+        scan = decode_scan(bytes(row["bytes"]), path)
+        if drop_walls:
+            scan = scan.with_(walls=None)
+        if need_normals:
+            scan = ensure_normals(scan)
+        # A fresh salt per pass makes each epoch see other FPS subsets (the paper's
+        # "invariant transformation" is two independent subsamples).
+        salt = int(np.random.default_rng().integers(1 << 30))
+        student, teacher = prepare_views(scan, num_points, scan_seed(base_seed, scan.scan_id, salt))
+    except (ScanError, ValueError) as error:
+        log.warning("skipping bad scan %s: %s", path, error)
+        if ledger is not None:
+            ledger.record_bad.remote(path, str(error))
+        return empty_row(path, num_points, str(error))
+    walls = np.zeros((MAX_WALLS, WALL_DIM), np.float32)
+    num_walls = -1
+    if student.walls is not None:
+        num_walls = len(student.walls)
+        walls[:num_walls] = student.walls
+    return {
+        "scan_id": scan.scan_id,
+        "path": path,
+        "ok": True,
+        "error": "",
+        "student_points": student.points,
+        "has_normals": student.normals is not None and teacher.normals is not None,
+        "student_normals": _normals_or_zeros(student.normals, num_points),
+        "teacher_points": teacher.points,
+        "teacher_normals": _normals_or_zeros(teacher.normals, num_points),
+        "walls": walls,
+        "num_walls": num_walls,
+    }
+
+
+def _normals_or_zeros(normals: np.ndarray | None, num_points: int) -> np.ndarray:
+    # Arrow tensor columns need one shape in every row; ``has_normals`` says which are real.
+    return np.zeros((num_points, 3), np.float32) if normals is None else normals
+
+
+def _is_ok(row: dict) -> bool:
+    return bool(row["ok"])
+
+
+def scan_dataset(
+    paths: Sequence[str],
+    filesystem,
+    num_points: int,
+    base_seed: int,
+    drop_walls: bool,
+    need_normals: bool,
+    ray_config: RayConfig,
+    ledger=None,
+) -> ray.data.Dataset:
+    """A lazy, streamed dataset of preprocessed rows (see the module docstring).
+
+    Shuffled per pass by randomising the block order (one file per block), so a
+    new epoch visits the files in another order without a global shuffle.
+    """
+    reader_kwargs = {"filesystem": filesystem} if filesystem is not None else {}
+    ds = ray.data.read_binary_files(
+        list(paths),
+        include_paths=True,
+        override_num_blocks=max(1, len(paths)),
+        ray_remote_args={"num_cpus": ray_config.cpus_per_data_task},
+        **reader_kwargs,
+    )
+    ds = ds.randomize_block_order()
+    ds = ds.map(
+        prepare_row,
+        fn_kwargs={
+            "num_points": num_points,
+            "base_seed": base_seed,
+            "drop_walls": drop_walls,
+            "need_normals": need_normals,
+            "ledger": ledger,
+        },
+        num_cpus=ray_config.cpus_per_data_task,
+    )
+    return ds.filter(_is_ok)
+
+
+def build_datasets(config: JobConfig, ledger=None) -> tuple[dict[str, ray.data.Dataset], ScanPools]:
+    """``{"labelled": ds, "unlabelled": ds}`` (the second only for semi-supervised runs)."""
+    pools = resolve_pools(config.data, config.semi.method)
+    common = dict(
+        filesystem=pools.filesystem,
+        num_points=config.model.num_points,
+        base_seed=config.train.seed,
+        ray_config=config.ray,
+        ledger=ledger,
+    )
+    datasets = {
+        LABELLED: scan_dataset(pools.labelled, drop_walls=False, need_normals=False, **common)
+    }
+    if pools.unlabelled:
+        datasets[UNLABELLED] = scan_dataset(
+            pools.unlabelled,
+            drop_walls=True,
+            need_normals=uses_gmf(config.semi.method),
+            **common,
+        )
+    return datasets, pools
+
+
+# ---------------------------------------------------------------- rows -> StepInputs
+
+
+def _batch_from_columns(batch: dict[str, np.ndarray], prefix: str, labelled: bool) -> Batch:
+    num_walls = batch["num_walls"].astype(np.int64)
+    size = len(num_walls)
+    num_slots = max(1, int(num_walls.max(initial=0)))
+    mask = np.arange(num_slots)[None, :] < num_walls[:, None]  # (B, G)
+    return Batch(
+        scan_ids=tuple(str(s) for s in batch["scan_id"]),
+        points=torch.from_numpy(np.ascontiguousarray(batch[f"{prefix}_points"], np.float32)),
+        normals=(
+            torch.from_numpy(np.ascontiguousarray(batch[f"{prefix}_normals"], np.float32))
+            if bool(np.all(batch["has_normals"]))
+            else None
+        ),
+        walls=torch.from_numpy(np.ascontiguousarray(batch["walls"][:, :num_slots], np.float32)),
+        wall_mask=torch.from_numpy(mask),
+        labelled=torch.full((size,), labelled, dtype=torch.bool),
+    )
+
+
+class ViewsCollate(NumpyBatchCollateFn):
+    """Rows of one pool -> (student Batch, teacher Batch), both (B, K, 3) on the CPU.
+
+    Ray Data calls this on its prefetch threads; device transfer happens in the worker.
+    """
+
+    def __init__(self, labelled: bool):
+        self.labelled = labelled
+
+    def __call__(self, batch: dict[str, np.ndarray]) -> tuple[Batch, Batch]:
+        return (
+            _batch_from_columns(batch, "student", self.labelled),
+            _batch_from_columns(batch, "teacher", self.labelled),
+        )
+
+
+def concat_batches(first: Batch, second: Batch) -> Batch:
+    """Labelled scans first, then unlabelled ones, walls padded to the larger G."""
+    slots = max(first.walls.shape[1], second.walls.shape[1])
+
+    def pad(b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        extra = slots - b.walls.shape[1]
+        walls = torch.nn.functional.pad(b.walls, (0, 0, 0, extra))
+        mask = torch.nn.functional.pad(b.wall_mask, (0, extra), value=False)
+        return walls, mask
+
+    (w1, m1), (w2, m2) = pad(first), pad(second)
+    normals = None
+    if first.normals is not None or second.normals is not None:
+        # Only the unlabelled scans' normals are used (GMF); zeros stand in for missing ones.
+        normals = torch.cat(
+            [
+                b.normals if b.normals is not None else torch.zeros_like(b.points)
+                for b in (first, second)
+            ]
+        )
+    return Batch(
+        scan_ids=first.scan_ids + second.scan_ids,
+        points=torch.cat([first.points, second.points]),
+        normals=normals,
+        walls=torch.cat([w1, w2]),
+        wall_mask=torch.cat([m1, m2]),
+        labelled=torch.cat([first.labelled, second.labelled]),
+    )
+
+
+def step_inputs_from_views(
+    labelled: tuple[Batch, Batch], unlabelled: tuple[Batch, Batch] | None, with_teacher: bool
+) -> StepInputs:
+    """One step's inputs: labelled + unlabelled student views, and the teacher views."""
+    if unlabelled is None:
+        student, teacher = labelled
+    else:
+        student = concat_batches(labelled[0], unlabelled[0])
+        teacher = concat_batches(labelled[1], unlabelled[1])
+    return StepInputs(student_view=student, teacher_view=teacher if with_teacher else None)
+
+
+class CyclingShard:
+    """Endless batches of one dataset shard: a new shuffled pass starts when one ends.
+
+    ``epoch`` counts completed passes (the data position saved in checkpoints).
+    All ranks get equal shards (``streaming_split(equal=True)``), so every rank
+    starts its next pass at the same step and the split's epochs stay in lockstep.
+    """
+
+    def __init__(self, shard, batch_size: int, labelled: bool, shuffle_buffer: int = 0):
+        self.shard = shard
+        self.batch_size = batch_size
+        self.collate = ViewsCollate(labelled)
+        self.shuffle_buffer = shuffle_buffer
+        self.epoch = 0
+        self.batches_in_epoch = 0
+        self._iterator = None
+
+    def _start_pass(self):
+        kwargs = {}
+        if self.shuffle_buffer > 0:
+            kwargs["local_shuffle_buffer_size"] = self.shuffle_buffer
+        return iter(
+            self.shard.iter_torch_batches(
+                batch_size=self.batch_size,
+                collate_fn=self.collate,
+                drop_last=True,
+                prefetch_batches=1,
+                **kwargs,
+            )
+        )
+
+    def next(self) -> tuple[Batch, Batch]:
+        for _ in range(2):
+            if self._iterator is None:
+                self._iterator = self._start_pass()
+            try:
+                item = next(self._iterator)
+                self.batches_in_epoch += 1
+                return item
+            except StopIteration:
+                empty = self.batches_in_epoch == 0
+                self._iterator = None
+                self.epoch += 1
+                self.batches_in_epoch = 0
+                if empty:
+                    break
+        raise RuntimeError(
+            f"a data shard yields no batch of {self.batch_size} scans: give the pool more "
+            "scans or lower train.batch_size / ray.num_workers"
+        )

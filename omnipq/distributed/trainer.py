@@ -1,0 +1,401 @@
+"""The Ray Train driver (:func:`run_training`) and the per-worker loop (:func:`train_worker`).
+
+Each worker builds the same :class:`TrainState`, wraps the student in DDP
+(``prepare_model``), pulls its shard of the labelled and unlabelled pools, and
+calls the one :func:`~omnipq.training.step.train_step`. After each step the
+teacher's buffers are pooled across ranks (``omnipq.distributed.sync``), so its
+pseudo-labels and checkpoints are the same on every rank. Rank 0 writes the
+checkpoints; every rank calls ``ray.train.report`` at the same steps (it is a
+barrier). Re-running a job with the same name resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import ray
+import ray.train
+import ray.train.torch
+
+from omnipq.config import JobConfig, config_to_dict
+from omnipq.distributed.data import (
+    LABELLED,
+    UNLABELLED,
+    CyclingShard,
+    build_datasets,
+    step_inputs_from_views,
+)
+from omnipq.distributed.ledger import LedgerSummary, RunLedger
+from omnipq.distributed.sync import gather_strings, module_digest, synchronize_teacher_buffers
+from omnipq.training.data import uses_gmf, uses_teacher
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FILE = "state.pt"
+HISTORY_FILE = "metrics.jsonl"
+RANK_SEED_STRIDE = 7919  # per-rank offset of the step generator's seed
+
+
+# ---------------------------------------------------------------- worker side
+
+
+@dataclass
+class RankTotals:
+    """Counters one rank accumulates (summed over ranks at each report)."""
+
+    steps: int = 0
+    labelled_scans: int = 0
+    unlabelled_scans: int = 0
+    pseudo_labels_requested: int = 0
+    pseudo_labels_accepted: int = 0
+    pseudo_labels_missed: int = 0
+    data_wait_s: float = 0.0
+    step_s: float = 0.0
+    gmf: dict = field(default_factory=dict)
+
+    def add(self, other: RankTotals) -> RankTotals:
+        out = RankTotals()
+        for name in (
+            "steps",
+            "labelled_scans",
+            "unlabelled_scans",
+            "pseudo_labels_requested",
+            "pseudo_labels_accepted",
+            "pseudo_labels_missed",
+            "data_wait_s",
+            "step_s",
+        ):
+            setattr(out, name, getattr(self, name) + getattr(other, name))
+        keys = set(self.gmf) | set(other.gmf)
+        out.gmf = {k: self.gmf.get(k, 0) + other.gmf.get(k, 0) for k in keys}
+        return out
+
+
+def _build_refiner(config: JobConfig, rank: int):
+    """(refiner, bank, mode) for GMF runs, (None, None, "none") otherwise."""
+    if not uses_gmf(config.semi.method):
+        return None, None, "none"
+    from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
+
+    seed = config.train.seed + RANK_SEED_STRIDE * rank
+    if config.semi.gmf_async:
+        from omnipq.distributed.gmf_pool import GmfActorPool
+
+        return (
+            GmfActorPool(config.semi, config.ray, seed=seed),
+            PseudoLabelBank(),
+            "async-actor-pool",
+        )
+    return InProcessRefiner(config.semi, seed=seed), PseudoLabelBank(), "sync-in-process"
+
+
+def _restore(state, checkpoint) -> dict:
+    from omnipq.training.checkpoint import load_checkpoint
+
+    with checkpoint.as_directory() as folder:
+        return load_checkpoint(Path(folder) / CHECKPOINT_FILE, state)
+
+
+def _report(state, config, metrics: dict, history: list[dict], is_rank0: bool, extra: dict, sink):
+    """Every rank reports (a barrier); rank 0 attaches the checkpoint."""
+    from omnipq.training.checkpoint import save_checkpoint
+
+    started = time.perf_counter()
+    if not is_rank0:
+        ray.train.report(metrics)
+        return
+    with tempfile.TemporaryDirectory(prefix="omnipq-ckpt-") as folder:
+        save_checkpoint(Path(folder) / CHECKPOINT_FILE, state, extra=extra)
+        with open(Path(folder) / HISTORY_FILE, "w") as out:
+            for row in history:
+                out.write(json.dumps(row) + "\n")
+        ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(folder))
+    sink.observe_checkpoint(time.perf_counter() - started)
+
+
+def train_worker(loop_config: dict) -> None:
+    """The loop every Train worker runs; ``loop_config = {"job": JobConfig, "ledger": handle}``."""
+    from omnipq.monitoring.ray_metrics import RayMetricsSink
+    from omnipq.training.state import build_train_state, seed_everything, step_generator
+    from omnipq.training.step import train_step
+
+    config: JobConfig = loop_config["job"]
+    ledger = loop_config["ledger"]
+    context = ray.train.get_context()
+    rank, world = context.get_world_rank(), context.get_world_size()
+    is_rank0 = rank == 0
+    device = ray.train.torch.get_device()
+
+    # Same seed on every rank: student and teacher start identical (DDP would only
+    # broadcast the student).
+    seed_everything(config.train.seed)
+    state = build_train_state(config, device)
+    checkpoint = ray.train.get_checkpoint()
+    extra = _restore(state, checkpoint) if checkpoint is not None else {}
+    restored_step = state.step if checkpoint is not None else None
+    # Proof of what was restored (compared with the digests the checkpoint's report gave).
+    restored_digests = {
+        "restored_student_digest": module_digest(state.student_module) if checkpoint else "",
+        "restored_teacher_digest": (
+            module_digest(state.teacher) if checkpoint and state.teacher is not None else ""
+        ),
+    }
+    seed_everything(config.train.seed + RANK_SEED_STRIDE * rank + state.step)
+    state.student = ray.train.torch.prepare_model(state.student)
+
+    attempt = 0
+    if is_rank0:
+        attempt = ray.get(ledger.start_attempt.remote(restored_step))
+    node_id = ray.get_runtime_context().get_node_id()
+    ledger.register_worker.remote(attempt, rank, os.getpid(), node_id)
+
+    teacher = uses_teacher(config.semi.method)
+    labelled = CyclingShard(ray.train.get_dataset_shard(LABELLED), config.train.batch_size, True)
+    labelled.epoch = int(extra.get("labelled_epoch", 0))
+    unlabelled = None
+    if teacher:
+        per_step = config.semi.unlabelled_per_batch or config.train.batch_size
+        unlabelled = CyclingShard(ray.train.get_dataset_shard(UNLABELLED), per_step, False)
+        unlabelled.epoch = int(extra.get("unlabelled_epoch", 0))
+    refiner, bank, gmf_mode = _build_refiner(config, rank)
+    sink = RayMetricsSink(rank=rank, run_name=config.run.name)
+    totals = RankTotals()
+    history: list[dict] = [dict(r) for r in extra.get("history", [])]
+    last_metrics = None
+    last_reported = -1
+
+    def report_now() -> None:
+        nonlocal last_reported
+        if state.teacher is not None:
+            synchronize_teacher_buffers(state.teacher)
+        local = json.dumps(
+            {
+                "totals": asdict(totals)
+                | {"gmf": refiner.stats.as_dict() if hasattr(refiner, "stats") else {}},
+                "teacher": module_digest(state.teacher) if state.teacher is not None else "",
+                "student": module_digest(state.student_module),
+                "node": node_id,
+            }
+        )
+        gathered = [json.loads(s) for s in gather_strings(local)]
+        summed = RankTotals()
+        for row in gathered:
+            summed = summed.add(RankTotals(**row["totals"]))
+        if summed.gmf.get("completed"):
+            summed.gmf["mean_latency_s"] = summed.gmf["latency_sum_s"] / summed.gmf["completed"]
+        digests = [row["teacher"] for row in gathered]
+        metrics = {
+            **(last_metrics.as_dict() if last_metrics is not None else {}),
+            "step": state.step,
+            "world_size": world,
+            "attempt": attempt,
+            "restored_from_step": -1 if restored_step is None else restored_step,
+            **restored_digests,
+            "teacher_digest": digests[0],
+            "student_digest": gathered[0]["student"],
+            "totals": asdict(summed),
+            "teacher_digests": digests,
+            "teacher_identical": len(set(digests)) == 1,
+            "worker_nodes": [row["node"] for row in gathered],
+            "gmf_mode": gmf_mode,
+        }
+        if is_rank0:
+            history.append({k: v for k, v in metrics.items() if not isinstance(v, list | dict)})
+        position = {
+            "labelled_epoch": labelled.epoch,
+            "unlabelled_epoch": unlabelled.epoch if unlabelled is not None else 0,
+            "history": history,
+        }
+        _report(state, config, metrics, history, is_rank0, position, sink)
+        last_reported = state.step
+
+    try:
+        while state.step < config.train.num_steps:
+            waited = time.perf_counter()
+            views_l = labelled.next()
+            views_u = unlabelled.next() if unlabelled is not None else None
+            inputs = step_inputs_from_views(views_l, views_u, with_teacher=teacher)
+            started = time.perf_counter()
+            rng = step_generator(config.train.seed + RANK_SEED_STRIDE * rank, state.step)
+            last_metrics = train_step(state, inputs, config, refiner, bank, rng)
+            if state.teacher is not None:
+                synchronize_teacher_buffers(state.teacher)
+            finished = time.perf_counter()
+            sink.observe_step(last_metrics, finished - started, started - waited)
+            if refiner is not None:
+                sink.observe_gmf(refiner.queue_depth, getattr(refiner, "last_latency_s", None))
+            totals.steps += 1
+            totals.labelled_scans += last_metrics.num_labelled
+            totals.unlabelled_scans += last_metrics.num_unlabelled
+            totals.pseudo_labels_requested += last_metrics.pseudo_labels_requested
+            totals.pseudo_labels_accepted += last_metrics.pseudo_labels_accepted
+            totals.pseudo_labels_missed += last_metrics.pseudo_labels_missed
+            totals.data_wait_s += started - waited
+            totals.step_s += finished - started
+            if is_rank0:
+                ledger.mark_step.remote(state.step)
+            every = config.train.checkpoint_every
+            if (every > 0 and state.step % every == 0) or state.step == config.train.num_steps:
+                report_now()
+        if last_reported != state.step:  # a resumed run that had nothing left to do
+            report_now()
+    finally:
+        if refiner is not None:
+            refiner.close()
+
+
+# ---------------------------------------------------------------- driver side
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What a finished distributed run tells its caller (and ``summary.json``).
+
+    Fields:
+        name: the run name (= Ray Train experiment name; reusing it resumes).
+        steps: optimizer steps the model has taken.
+        metrics: the last report of rank 0 (step metrics, summed totals, teacher digests).
+        checkpoint: where the last checkpoint lives (local path or URI).
+        ledger: bad files, attempts, restores and redone steps.
+        gmf_mode: ``none``, ``sync-in-process`` or ``async-actor-pool``.
+        num_labelled_files, num_unlabelled_files: the pools.
+        seconds: wall time of ``fit``.
+        eval: the layout metric on ``data.val`` (empty when not evaluated).
+    """
+
+    name: str
+    steps: int
+    metrics: dict
+    checkpoint: str
+    ledger: LedgerSummary
+    gmf_mode: str
+    num_labelled_files: int
+    num_unlabelled_files: int
+    seconds: float
+    eval: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        out = asdict(self)
+        out["ledger"] = self.ledger.as_dict()
+        out["steps_redone"] = self.ledger.steps_redone
+        out["num_bad_files"] = self.ledger.num_bad_files
+        return out
+
+
+def storage_for(config: JobConfig):
+    """(storage_path, storage_filesystem) for ``RunConfig``: a local folder or an S3 prefix."""
+    path = config.ray.storage_path or str(Path(config.run.out_dir).resolve() / "ray")
+    if "://" not in path:
+        return str(Path(path).resolve()), None
+    import pyarrow.fs
+
+    from omnipq.data.store import resolve_location
+
+    fs, inner = resolve_location(path)
+    return inner, pyarrow.fs.PyFileSystem(pyarrow.fs.FSSpecHandler(fs))
+
+
+def build_trainer(config: JobConfig, ledger, datasets: dict):
+    """The ``TorchTrainer`` of a job (gloo on CPU, nccl on GPU)."""
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    r = config.ray
+    resources = {"CPU": r.cpus_per_worker}
+    if r.use_gpu:
+        resources["GPU"] = 1
+    storage_path, storage_filesystem = storage_for(config)
+    return TorchTrainer(
+        train_worker,
+        train_loop_config={"job": config, "ledger": ledger},
+        torch_config=TorchConfig(backend="nccl" if r.use_gpu else "gloo"),
+        scaling_config=ScalingConfig(
+            num_workers=r.num_workers, use_gpu=r.use_gpu, resources_per_worker=resources
+        ),
+        run_config=RunConfig(
+            name=config.run.name,
+            storage_path=storage_path,
+            storage_filesystem=storage_filesystem,
+            failure_config=FailureConfig(max_failures=r.max_failures),
+            checkpoint_config=CheckpointConfig(num_to_keep=r.num_checkpoints_to_keep),
+        ),
+        datasets=datasets,
+        dataset_config=ray.train.DataConfig(datasets_to_split="all"),
+    )
+
+
+def evaluate_checkpoint(config: JobConfig, checkpoint) -> dict:
+    """Layout metric of the checkpoint's teacher (else student) on ``data.val``."""
+    from omnipq.data.store import read_folder
+    from omnipq.training.checkpoint import load_model_for_inference
+    from omnipq.training.predict import evaluate_model
+
+    if not config.data.val:
+        return {}
+    report = read_folder(config.data.val)
+    scans = sorted((s for s in report.scans if s.walls is not None), key=lambda s: s.scan_id)
+    if config.data.max_val_scans > 0:
+        scans = scans[: config.data.max_val_scans]
+    if not scans:
+        return {}
+    weights = "teacher" if uses_teacher(config.semi.method) else "student"
+    with checkpoint.as_directory() as folder:
+        model, _ = load_model_for_inference(Path(folder) / CHECKPOINT_FILE, "cpu", weights)
+    result = evaluate_model(model, scans, config.model, config.eval)
+    return {"weights": weights, **result.as_dict()}
+
+
+def run_training(
+    config: JobConfig, evaluate: bool = True, on_ledger: Callable[[object], None] | None = None
+) -> RunSummary:
+    """Fit the job on the connected Ray cluster (``ray.init`` must have run) and summarise it.
+
+    Args:
+        evaluate: score the last checkpoint on ``data.val`` in the driver.
+        on_ledger: called with the run's :class:`RunLedger` handle before training starts
+            (to watch progress, e.g. from a test or a notebook).
+    """
+    ledger = RunLedger.options(
+        name=f"omnipq-ledger-{config.run.name}-{uuid.uuid4().hex[:8]}"
+    ).remote()
+    if on_ledger is not None:
+        on_ledger(ledger)
+    datasets, pools = build_datasets(config, ledger)
+    trainer = build_trainer(config, ledger, datasets)
+    started = time.perf_counter()
+    result = trainer.fit()
+    seconds = time.perf_counter() - started
+    metrics = dict(result.metrics or {})
+    ledger_summary = ray.get(ledger.summary.remote())
+    checkpoint = result.checkpoint
+    eval_result = evaluate_checkpoint(config, checkpoint) if evaluate and checkpoint else {}
+    summary = RunSummary(
+        name=config.run.name,
+        steps=int(metrics.get("step", 0)),
+        metrics=metrics,
+        checkpoint=checkpoint.path if checkpoint is not None else "",
+        ledger=ledger_summary,
+        gmf_mode=str(metrics.get("gmf_mode", "none")),
+        num_labelled_files=len(pools.labelled),
+        num_unlabelled_files=len(pools.unlabelled),
+        seconds=seconds,
+        eval=eval_result,
+    )
+    ray.kill(ledger)
+    return summary
+
+
+def write_summary(summary: RunSummary, config: JobConfig) -> Path:
+    """``<run_dir>/summary.json`` (with the job config beside the results)."""
+    path = config.run_dir / "summary.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({**summary.as_dict(), "config": config_to_dict(config)}, indent=2))
+    return path

@@ -1,0 +1,166 @@
+"""The distributed entry point: ``python -m omnipq.job --config jobs/smoke.toml``.
+
+Works directly (starts or joins a local Ray cluster) and under
+``ray job submit --working-dir . -- python -m omnipq.job --config ...`` (joins the
+job's cluster). Prints the run summary as one ``OMNIPQ_SUMMARY {json}`` line,
+writes ``<run_dir>/summary.json`` and exits 0 only when training finished.
+
+A job file may carry a ``[synthesize]`` table, read only here: each entry names a
+data folder key and the synthetic rooms to generate there when it is missing, e.g.
+``[synthesize.train] domain = "scannet", num_scans = 24, seed = 0``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import tomllib
+
+from omnipq.config import ConfigError, JobConfig, config_from_dict, merge_dicts
+
+log = logging.getLogger("omnipq.job")
+
+SYNTH_KEYS = ("train", "val", "unlabelled")
+
+
+@dataclass(frozen=True)
+class SynthSpec:
+    """Synthetic rooms to generate into one data folder when it does not exist."""
+
+    domain: str
+    num_scans: int
+    seed: int = 0
+
+
+def parse_override(text: str) -> dict:
+    """``train.num_steps=5`` -> ``{"train": {"num_steps": 5}}`` (the value is TOML)."""
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE")
+    try:
+        parsed = tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value  # a bare string
+    out: dict = {}
+    node = out
+    parts = key.strip().split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = parsed
+    return out
+
+
+def load_job(path: str, overrides: list[str]) -> tuple[JobConfig, dict[str, SynthSpec]]:
+    """The validated config and the ``[synthesize]`` specs of a job file."""
+    try:
+        values = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such job file") from None
+    for text in overrides:
+        values = merge_dicts(values, parse_override(text))
+    synth_table = values.pop("synthesize", {})
+    unknown = sorted(set(synth_table) - set(SYNTH_KEYS))
+    if unknown:
+        raise ConfigError(
+            f"{path}: synthesize: unknown key(s) {unknown}; known: {list(SYNTH_KEYS)}"
+        )
+    specs = {key: SynthSpec(**spec) for key, spec in synth_table.items()}
+    try:
+        config = config_from_dict(values)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
+    return config, specs
+
+
+def absolute_local_paths(config: JobConfig) -> JobConfig:
+    """Local data and output folders as absolute paths: Ray workers have another cwd."""
+
+    def fix(location: str) -> str:
+        return location if not location or "://" in location else str(Path(location).resolve())
+
+    data = replace(
+        config.data,
+        train=fix(config.data.train),
+        val=fix(config.data.val),
+        unlabelled=fix(config.data.unlabelled),
+    )
+    run = replace(config.run, out_dir=fix(config.run.out_dir))
+    ray_section = replace(config.ray, storage_path=fix(config.ray.storage_path))
+    return replace(config, data=data, run=run, ray=ray_section)
+
+
+def ensure_synthetic_data(config: JobConfig, specs: dict[str, SynthSpec]) -> None:
+    """Generate each ``[synthesize]`` folder that is missing (local folders only)."""
+    for key, spec in specs.items():
+        location = getattr(config.data, key)
+        if not location or "://" in location or Path(location).is_dir():
+            continue
+        from omnipq.data.synth import synthesize_dataset
+
+        log.info("generating %d synthetic %s rooms into %s", spec.num_scans, spec.domain, location)
+        synthesize_dataset(spec.domain, spec.num_scans, spec.seed, location)
+
+
+def connect_ray(config: JobConfig) -> None:
+    """Join ``ray.address`` / ``RAY_ADDRESS`` (``ray job submit`` sets it) or start Ray locally."""
+    import ray
+
+    if ray.is_initialized():
+        return
+    if config.ray.address:
+        ray.init(address=config.ray.address)
+    elif os.environ.get("RAY_ADDRESS"):
+        ray.init()
+    else:
+        kwargs = {}
+        if config.ray.object_store_memory_mb:
+            kwargs["object_store_memory"] = config.ray.object_store_memory_mb * 2**20
+        ray.init(**kwargs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m omnipq.job", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument("--config", required=True, help="job TOML file (jobs/*.toml)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, e.g. --set train.num_steps=4 (repeatable)",
+    )
+    parser.add_argument("--no-eval", action="store_true", help="skip the evaluation on data.val")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        config, specs = load_job(args.config, args.set)
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    config = absolute_local_paths(config)
+    ensure_synthetic_data(config, specs)
+    connect_ray(config)
+    from omnipq.distributed.trainer import run_training, write_summary
+
+    summary = run_training(config, evaluate=not args.no_eval)
+    path = write_summary(summary, config)
+    print("OMNIPQ_SUMMARY " + json.dumps(summary.as_dict()), flush=True)
+    print(f"summary written to {path}", flush=True)
+    done = summary.steps >= config.train.num_steps
+    if not done:
+        print(
+            f"error: run stopped at step {summary.steps} of {config.train.num_steps}",
+            file=sys.stderr,
+        )
+    return 0 if done else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

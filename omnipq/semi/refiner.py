@@ -1,0 +1,164 @@
+"""The pseudo-label refinement interface between the training step and GMF.
+
+The training step submits one :class:`RefineRequest` per unlabelled scene (the teacher quad
+chosen by :func:`omnipq.semi.gmf.select_quad_to_refine`, in the scan's own frame) and reads
+refined quads back from a :class:`PseudoLabelBank`. :class:`InProcessRefiner` computes on
+submit (the paper's synchronous behaviour); the Ray actor pool in
+``omnipq.distributed.gmf_pool`` implements the same :class:`PseudoLabelRefiner` protocol and
+calls the same :func:`refine_request`. Everything crossing this boundary is numpy.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+from omnipq.config import SemiConfig
+from omnipq.semi.gmf import refine_quads
+
+
+@dataclass(frozen=True)
+class RefineRequest:
+    """One teacher quad to refine.
+
+    Fields:
+        scan_id: the unlabelled scan.
+        teacher_step: the training step whose teacher predicted ``quad``.
+        quad: (8,) ``[c, n, w, h]`` in the scan's own (untransformed) frame.
+        points: (N, 3) the scan's points, same frame.
+        normals: (N, 3) unit point normals.
+    """
+
+    scan_id: str
+    teacher_step: int
+    quad: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+
+
+@dataclass(frozen=True)
+class RefinedQuad:
+    """The GMF result for one request.
+
+    Fields:
+        scan_id, teacher_step: copied from the request.
+        quad: (8,) float32 refined quad, or None when the refinement was not valid (too few
+            kept points or a degenerate mixture fit): no pseudo-label for this request.
+        num_kept: points the filter kept.
+        seconds: wall time of the refinement.
+    """
+
+    scan_id: str
+    teacher_step: int
+    quad: np.ndarray | None
+    num_kept: int
+    seconds: float
+
+
+def refine_request(
+    request: RefineRequest, config: SemiConfig, generator: torch.Generator | None = None
+) -> RefinedQuad:
+    """Run :func:`omnipq.semi.gmf.refine_quads` on one request (CPU, float64 fit)."""
+    start = time.perf_counter()
+    points = torch.from_numpy(np.asarray(request.points, dtype=np.float32))[None]  # (1, N, 3)
+    normals = torch.from_numpy(np.asarray(request.normals, dtype=np.float32))[None]
+    quad = torch.from_numpy(np.asarray(request.quad, dtype=np.float32))[None]  # (1, 8)
+    refinement = refine_quads(points, normals, None, quad, config, generator)
+    valid = bool(refinement.valid[0])
+    return RefinedQuad(
+        scan_id=request.scan_id,
+        teacher_step=request.teacher_step,
+        quad=refinement.quads[0].numpy().astype(np.float32) if valid else None,
+        num_kept=int(refinement.num_kept[0]),
+        seconds=time.perf_counter() - start,
+    )
+
+
+@runtime_checkable
+class PseudoLabelRefiner(Protocol):
+    """Where refinement requests go and results come back from."""
+
+    def submit(self, requests: list[RefineRequest]) -> None:
+        """Queue requests (may compute them right away)."""
+        ...
+
+    def poll(self, timeout_s: float = 0.0) -> list[RefinedQuad]:
+        """Results finished since the last poll, waiting at most ``timeout_s`` for the first."""
+        ...
+
+    @property
+    def queue_depth(self) -> int:
+        """Requests submitted and not yet finished."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class InProcessRefiner:
+    """Computes each request synchronously in :meth:`submit` (the local, paper-faithful mode)."""
+
+    def __init__(self, config: SemiConfig, seed: int = 0):
+        self.config = config
+        self._generator = torch.Generator().manual_seed(seed)
+        self._done: list[RefinedQuad] = []
+        self._closed = False
+
+    def submit(self, requests: list[RefineRequest]) -> None:
+        if self._closed:
+            raise RuntimeError("InProcessRefiner is closed")
+        self._done.extend(refine_request(r, self.config, self._generator) for r in requests)
+
+    def poll(self, timeout_s: float = 0.0) -> list[RefinedQuad]:
+        done, self._done = self._done, []
+        return done
+
+    @property
+    def queue_depth(self) -> int:
+        return 0  # nothing is ever pending: submit finished the work
+
+    def close(self) -> None:
+        self._closed = True
+        self._done = []
+
+
+class PseudoLabelBank:
+    """The newest valid refined quad per scan.
+
+    Results can arrive out of order from a pool; one from an older teacher never replaces a
+    newer one, and an invalid result (``quad is None``) never erases a valid label.
+    """
+
+    def __init__(self) -> None:
+        self._labels: dict[str, RefinedQuad] = {}
+
+    def update(self, results: Iterable[RefinedQuad]) -> int:
+        """Store the results; returns how many labels were added or replaced."""
+        changed = 0
+        for result in results:
+            if result.quad is None:
+                continue
+            current = self._labels.get(result.scan_id)
+            if current is None or result.teacher_step >= current.teacher_step:
+                self._labels[result.scan_id] = result
+                changed += 1
+        return changed
+
+    def lookup(self, scan_id: str, min_teacher_step: int | None = None) -> RefinedQuad | None:
+        """The label for ``scan_id``; None if absent or older than ``min_teacher_step``."""
+        label = self._labels.get(scan_id)
+        if label is None or (
+            min_teacher_step is not None and label.teacher_step < min_teacher_step
+        ):
+            return None
+        return label
+
+    def __len__(self) -> int:
+        return len(self._labels)
+
+    def __contains__(self, scan_id: object) -> bool:
+        return scan_id in self._labels

@@ -1,0 +1,171 @@
+"""Atomic, weights-only checkpoints of a :class:`TrainState`.
+
+A checkpoint holds only tensors and primitive containers, so it is read with
+``torch.load(..., weights_only=True)``: loading one never runs pickled code.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from omnipq.config import ConfigError, JobConfig, config_from_dict, config_to_dict
+from omnipq.training.state import TrainState, capture_rng_state, restore_rng_state
+
+FORMAT = "omnipq-checkpoint-1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file and the problem."""
+
+    def __init__(self, path: str | Path, problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path = str(path)
+        self.problem = problem
+
+
+def save_checkpoint(path: str | Path, state: TrainState, extra: dict | None = None) -> None:
+    """Write ``state`` (+ ``extra``: primitives/tensors only, e.g. the data position) atomically.
+
+    The bytes go to a temporary file in the same folder, are fsynced, then
+    ``os.replace``d over ``path``: a crash mid-write leaves the previous file intact.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": FORMAT,
+        "step": int(state.step),
+        "student": state.student_module.state_dict(),
+        "teacher": None if state.teacher is None else state.teacher.state_dict(),
+        "optimizer": state.optimizer.state_dict(),
+        "scheduler": state.scheduler.state_dict(),
+        "rng": capture_rng_state(),
+        "config": config_to_dict(state.config),
+        "extra": dict(extra or {}),
+    }
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_folder(path.parent)
+
+
+def _fsync_folder(folder: Path) -> None:
+    # Makes the rename itself durable; not possible on every platform.
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def read_checkpoint(path: str | Path, map_location: torch.device | str = "cpu") -> dict:
+    """The raw payload, validated for format; raises :class:`CheckpointError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(path, "no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:  # truncated zip, not a torch file, unsafe pickle ...
+        raise CheckpointError(
+            path, f"not a readable checkpoint (corrupt or truncated?): {error}"
+        ) from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(path, f"not an omnipq checkpoint (expected format {FORMAT!r})")
+    return payload
+
+
+def _config_differences(stored: dict, current: dict, prefix: str = "") -> list[str]:
+    keys = sorted(set(stored) | set(current))
+    out = []
+    for key in keys:
+        a, b = stored.get(key), current.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _config_differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: checkpoint {a!r} vs job {b!r}")
+    return out
+
+
+def _load_module(path: Path, module: nn.Module, weights: dict, what: str) -> None:
+    try:
+        module.load_state_dict(weights)
+    except RuntimeError as error:
+        raise CheckpointError(path, f"{what} weights do not fit the model: {error}") from None
+
+
+def load_checkpoint(path: str | Path, state: TrainState) -> dict:
+    """Restore ``state`` in place (weights, optimizer, schedule, step, global RNGs).
+
+    Returns:
+        the ``extra`` dict given to :func:`save_checkpoint`.
+    Raises:
+        CheckpointError when the file is missing, corrupt, or was written for another
+        model config or method.
+    """
+    path = Path(path)
+    device = next(state.student_module.parameters()).device
+    payload = read_checkpoint(path, map_location=device)
+    current = config_to_dict(state.config)
+    stored = payload.get("config", {})
+    diffs = _config_differences({"model": stored.get("model", {})}, {"model": current["model"]})
+    if diffs:
+        raise CheckpointError(path, "written for another model config: " + "; ".join(diffs))
+    if (payload["teacher"] is None) != (state.teacher is None):
+        raise CheckpointError(
+            path,
+            f"teacher mismatch: checkpoint {'has no' if payload['teacher'] is None else 'has a'} "
+            f"teacher, the job (semi.method = {state.config.semi.method!r}) "
+            f"{'needs' if state.teacher is not None else 'has none'}",
+        )
+    _load_module(path, state.student_module, payload["student"], "student")
+    if state.teacher is not None:
+        _load_module(path, state.teacher, payload["teacher"], "teacher")
+    try:
+        state.optimizer.load_state_dict(payload["optimizer"])
+        state.scheduler.load_state_dict(payload["scheduler"])
+    except (ValueError, KeyError, RuntimeError) as error:
+        raise CheckpointError(path, f"optimizer state does not fit: {error}") from None
+    state.step = int(payload["step"])
+    restore_rng_state(payload["rng"])
+    return dict(payload.get("extra", {}))
+
+
+def load_model_for_inference(
+    path: str | Path, device: torch.device | str = "cpu", weights: str = "student"
+) -> tuple[nn.Module, JobConfig]:
+    """The model of a checkpoint in eval mode, and the job it was trained with.
+
+    Args:
+        weights: ``student`` or ``teacher`` (the EMA weights, when the run had one).
+    """
+    from omnipq.model.pq_transformer import build_model
+
+    path = Path(path)
+    payload = read_checkpoint(path, map_location=device)
+    try:
+        config = config_from_dict(payload["config"])
+    except (ConfigError, KeyError) as error:
+        raise CheckpointError(path, f"stored config is not valid: {error}") from None
+    if weights not in ("student", "teacher"):
+        raise ValueError(f"weights must be 'student' or 'teacher', got {weights!r}")
+    if payload.get(weights) is None:
+        raise CheckpointError(path, f"has no {weights} weights")
+    model = build_model(config.model).to(device)
+    _load_module(path, model, payload[weights], weights)
+    model.eval()
+    return model, config

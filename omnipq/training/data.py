@@ -1,0 +1,237 @@
+"""Local data feeding: read the splits, split labelled/unlabelled, stream StepInputs.
+
+The stream is a pure function of the step index (per-epoch shuffles and per-(epoch,
+scan) sampling seeds are derived from the run seed), so a resumed run sees exactly
+the batches an uninterrupted one would; the only "data position" is the step.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from omnipq.config import JobConfig
+from omnipq.data.batch import collate_scans
+from omnipq.data.preprocess import ensure_normals, prepare_views, sample_scan
+from omnipq.data.scan import Scan
+from omnipq.data.store import read_folder
+from omnipq.training.records import StepInputs
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LocalData:
+    """The scans of one local run.
+
+    Fields:
+        labelled: scans with walls (the supervised set), sorted by id.
+        unlabelled: scans with ``walls=None`` (empty for supervised training).
+        val: labelled validation scans.
+        bad_files: ``(path, problem)`` of every file that was skipped, all splits.
+    """
+
+    labelled: tuple[Scan, ...]
+    unlabelled: tuple[Scan, ...]
+    val: tuple[Scan, ...]
+    bad_files: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def num_bad_files(self) -> int:
+        return len(self.bad_files)
+
+
+def split_labelled(
+    scans: list[Scan] | tuple[Scan, ...], fraction: float
+) -> tuple[list[Scan], list[Scan]]:
+    """(first int(N * fraction) of the id-sorted scans, the rest): the reference's subsets."""
+    ordered = sorted(scans, key=lambda s: s.scan_id)
+    num_labelled = int(len(ordered) * fraction)
+    return ordered[:num_labelled], ordered[num_labelled:]
+
+
+def strip_walls(scan: Scan) -> Scan:
+    """The scan as an unlabelled one: its walls (if the file had any) are never seen."""
+    return scan if scan.walls is None else scan.with_(walls=None)
+
+
+def uses_teacher(method: str) -> bool:
+    return method in ("qmt", "gmf", "qmt_gmf")
+
+
+def uses_gmf(method: str) -> bool:
+    return method in ("gmf", "qmt_gmf")
+
+
+def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
+    """Read train / unlabelled / val through the store and apply the label split.
+
+    Raises:
+        ValueError when no labelled training scan is left.
+    """
+    data, method = config.data, config.semi.method
+    bad: list[tuple[str, str]] = []
+    train = read_folder(data.train, progress=progress)
+    bad += train.errors
+    with_walls = [s for s in train.scans if s.walls is not None]
+    if len(with_walls) < len(train.scans):
+        log.warning(
+            "%s: %d scans without walls are not used as labelled data",
+            data.train,
+            len(train.scans) - len(with_walls),
+        )
+    labelled, rest = split_labelled(with_walls, data.labelled_fraction)
+    if not labelled:
+        raise ValueError(
+            f"{data.train}: no labelled scans (found {len(with_walls)} with walls, "
+            f"labelled_fraction {data.labelled_fraction})"
+        )
+    unlabelled: list[Scan] = []
+    if uses_teacher(method):
+        if data.unlabelled:
+            report = read_folder(data.unlabelled, progress=progress)
+            bad += report.errors
+            unlabelled = sorted(report.scans, key=lambda s: s.scan_id)
+        else:
+            unlabelled = rest
+        unlabelled = [strip_walls(s) for s in unlabelled]
+        if uses_gmf(method):
+            # GMF needs point normals; estimate them once here rather than every step.
+            unlabelled = [ensure_normals(s) for s in unlabelled]
+        if not unlabelled:
+            raise ValueError(f"semi.method = {method!r} but there are no unlabelled scans")
+    val_scans: list[Scan] = []
+    if data.val:
+        report = read_folder(data.val, progress=progress)
+        bad += report.errors
+        val_scans = sorted(
+            (s for s in report.scans if s.walls is not None), key=lambda s: s.scan_id
+        )
+        if data.max_val_scans > 0:
+            val_scans = val_scans[: data.max_val_scans]
+    return LocalData(tuple(labelled), tuple(unlabelled), tuple(val_scans), tuple(bad))
+
+
+def derived_seed(*keys: int) -> int:
+    """A 32-bit seed from integer keys (independent streams per key tuple)."""
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
+
+
+_LABELLED, _UNLABELLED = 1, 2
+
+
+class StepInputStream:
+    """An infinite, seeded iterator of :class:`StepInputs` starting at ``start_step``.
+
+    Each step takes ``batch_size`` labelled scans and, when a teacher is used,
+    ``num_unlabelled`` unlabelled ones, walking through each set in a fresh
+    permutation per epoch. One batch is prepared ahead on a worker thread
+    (sampling is numpy/open3d and releases the GIL), overlapping the train step.
+    """
+
+    def __init__(
+        self,
+        labelled: tuple[Scan, ...] | list[Scan],
+        unlabelled: tuple[Scan, ...] | list[Scan],
+        *,
+        num_points: int,
+        batch_size: int,
+        num_unlabelled: int,
+        with_teacher_view: bool,
+        seed: int,
+        start_step: int = 0,
+        prefetch: bool = True,
+    ):
+        if not labelled:
+            raise ValueError("StepInputStream: no labelled scans")
+        if with_teacher_view and num_unlabelled > 0 and not unlabelled:
+            raise ValueError("StepInputStream: unlabelled scans requested but none given")
+        self.labelled = tuple(labelled)
+        self.unlabelled = tuple(unlabelled)
+        self.num_points = num_points
+        self.batch_size = batch_size
+        self.num_unlabelled = num_unlabelled if with_teacher_view else 0
+        self.with_teacher_view = with_teacher_view
+        self.seed = seed
+        self.step = start_step
+        self._pool = ThreadPoolExecutor(max_workers=1) if prefetch else None
+        self._pending: Future | None = None
+
+    @classmethod
+    def from_config(
+        cls, data: LocalData, config: JobConfig, start_step: int = 0, prefetch: bool = True
+    ) -> StepInputStream:
+        teacher = uses_teacher(config.semi.method)
+        return cls(
+            data.labelled,
+            data.unlabelled,
+            num_points=config.model.num_points,
+            batch_size=config.train.batch_size,
+            num_unlabelled=(config.semi.unlabelled_per_batch or config.train.batch_size)
+            if teacher
+            else 0,
+            with_teacher_view=teacher,
+            seed=config.train.seed,
+            start_step=start_step,
+            prefetch=prefetch,
+        )
+
+    def _picks(
+        self, scans: tuple[Scan, ...], per_step: int, step: int, role: int
+    ) -> list[tuple[int, int]]:
+        """(epoch, index into ``scans``) of the ``per_step`` scans of ``step``."""
+        picks = []
+        n = len(scans)
+        for k in range(step * per_step, (step + 1) * per_step):
+            epoch, position = divmod(k, n)
+            order = np.random.default_rng(derived_seed(self.seed, role, epoch)).permutation(n)
+            picks.append((epoch, int(order[position])))
+        return picks
+
+    def _views(self, scan: Scan, epoch: int, index: int, role: int) -> tuple[Scan, Scan | None]:
+        seed = derived_seed(self.seed, role, epoch, index, 7)
+        if self.with_teacher_view:
+            return prepare_views(scan, self.num_points, seed)
+        return sample_scan(scan, self.num_points, seed), None
+
+    def batch_at(self, step: int) -> StepInputs:
+        """The inputs of ``step`` (a pure function of the step and the seed)."""
+        student, teacher = [], []
+        for role, scans, per_step in (
+            (_LABELLED, self.labelled, self.batch_size),
+            (_UNLABELLED, self.unlabelled, self.num_unlabelled),
+        ):
+            if per_step == 0:
+                continue
+            for epoch, index in self._picks(scans, per_step, step, role):
+                s_view, t_view = self._views(scans[index], epoch, index, role)
+                student.append(s_view)
+                teacher.append(t_view)
+        return StepInputs(
+            student_view=collate_scans(student),
+            teacher_view=collate_scans(teacher) if self.with_teacher_view else None,
+        )
+
+    def __iter__(self) -> StepInputStream:
+        return self
+
+    def __next__(self) -> StepInputs:
+        if self._pool is None:
+            inputs = self.batch_at(self.step)
+        else:
+            if self._pending is None:
+                self._pending = self._pool.submit(self.batch_at, self.step)
+            inputs = self._pending.result()
+            self._pending = self._pool.submit(self.batch_at, self.step + 1)
+        self.step += 1
+        return inputs
+
+    def close(self) -> None:
+        if self._pool is not None:
+            if self._pending is not None:
+                self._pending.cancel()
+            self._pool.shutdown(wait=True)
+            self._pool = None

@@ -1,0 +1,226 @@
+"""The local single-process training loop (``omnipq train``). Never imports Ray.
+
+Read top to bottom: seed, data, state, (resume), loop {step, log, eval, checkpoint},
+final checkpoint + eval + ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import tomllib
+import torch
+
+from omnipq.config import ConfigError, JobConfig, load_config
+from omnipq.monitoring.sink import MetricsSink, NullSink
+from omnipq.training.checkpoint import load_checkpoint, save_checkpoint
+from omnipq.training.data import LocalData, StepInputStream, load_local_data, uses_gmf
+from omnipq.training.predict import evaluate_model
+from omnipq.training.records import EvalResult
+from omnipq.training.state import (
+    TrainState,
+    build_train_state,
+    resolve_device,
+    seed_everything,
+    step_generator,
+)
+from omnipq.training.step import train_step
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+def _write_line(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def _evaluate(state: TrainState, data: LocalData, config: JobConfig) -> EvalResult | None:
+    if not data.val:
+        return None
+    return evaluate_model(
+        state.student_module, data.val, config.model, config.eval, config.train.batch_size
+    )
+
+
+def _build_refiner(config: JobConfig):
+    if not uses_gmf(config.semi.method):
+        return None, None
+    from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
+
+    return InProcessRefiner(config.semi, seed=config.train.seed), PseudoLabelBank()
+
+
+def train_local(
+    config: JobConfig,
+    resume: bool,
+    sink: MetricsSink | None = None,
+    max_steps_this_run: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Train ``config`` in this process; returns the run summary (also ``<run_dir>/metrics.json``).
+
+    Args:
+        resume: continue from ``<run_dir>/checkpoint.pt`` when it exists (an exact
+            continuation: the data stream and step RNG are functions of the step, and the
+            checkpoint holds the weights, optimizer, schedule and torch RNG).
+        max_steps_this_run: stop (with a checkpoint, as if interrupted) after this many
+            steps; None runs to ``train.num_steps``.
+    """
+    sink = sink or NullSink()
+    train = config.train
+    seed_everything(train.seed)
+    if train.num_threads > 0:
+        torch.set_num_threads(train.num_threads)
+    device = resolve_device(train.device)
+    run_dir = config.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = run_dir / CHECKPOINT_NAME
+    metrics_path = run_dir / "metrics.jsonl"
+
+    data = load_local_data(config, progress=progress)
+    state = build_train_state(config, device)
+    resumed_from = None
+    if resume and checkpoint_path.exists():
+        load_checkpoint(checkpoint_path, state)
+        resumed_from = state.step
+        log.info("resumed %s at step %d", checkpoint_path, state.step)
+    elif metrics_path.exists():
+        metrics_path.unlink()
+    refiner, bank = _build_refiner(config)
+    stream = StepInputStream.from_config(data, config, start_step=state.step)
+
+    stop_at = train.num_steps
+    if max_steps_this_run is not None:
+        stop_at = min(stop_at, state.step + max_steps_this_run)
+    started = time.perf_counter()
+    first_step = state.step
+    totals = {"requested": 0, "accepted": 0, "missed": 0}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=train.num_steps, initial=state.step, desc=config.run.name, unit="step")
+    try:
+        while state.step < stop_at:
+            waited = time.perf_counter()
+            inputs = next(stream)
+            step_started = time.perf_counter()
+            metrics = train_step(
+                state, inputs, config, refiner, bank, step_generator(train.seed, state.step)
+            )
+            step_seconds = time.perf_counter() - step_started
+            data_seconds = step_started - waited
+            sink.observe_step(metrics, step_seconds, data_seconds)
+            if refiner is not None:
+                sink.observe_gmf(refiner.queue_depth, None)
+            totals["requested"] += metrics.pseudo_labels_requested
+            totals["accepted"] += metrics.pseudo_labels_accepted
+            totals["missed"] += metrics.pseudo_labels_missed
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{metrics.loss:.3f}")
+            if train.log_every > 0 and state.step % train.log_every == 0:
+                _write_line(
+                    metrics_path,
+                    {
+                        "kind": "train",
+                        **metrics.as_dict(),
+                        "step_seconds": step_seconds,
+                        "data_seconds": data_seconds,
+                    },
+                )
+            if (
+                train.eval_every > 0
+                and state.step % train.eval_every == 0
+                and state.step < train.num_steps
+            ):
+                result = _evaluate(state, data, config)
+                if result is not None:
+                    _write_line(
+                        metrics_path, {"kind": "eval", "step": state.step, **result.as_dict()}
+                    )
+            if train.checkpoint_every > 0 and state.step % train.checkpoint_every == 0:
+                _checkpoint(checkpoint_path, state, sink)
+    finally:
+        stream.close()
+        if bar is not None:
+            bar.close()
+        if refiner is not None:
+            refiner.close()
+    seconds = time.perf_counter() - started
+    _checkpoint(checkpoint_path, state, sink)
+    steps_run = state.step - first_step
+    scans_per_step = stream.batch_size + stream.num_unlabelled
+    summary = {
+        "run": config.run.name,
+        "method": config.semi.method,
+        "gmf_mode": ("async" if config.semi.gmf_async else "sync")
+        if uses_gmf(config.semi.method)
+        else None,
+        "steps": state.step,
+        "steps_this_run": steps_run,
+        "finished": state.step >= train.num_steps,
+        "resumed_from": resumed_from,
+        "seconds": seconds,
+        "scans_per_second": steps_run * scans_per_step / seconds if seconds > 0 else 0.0,
+        "num_labelled": len(data.labelled),
+        "num_unlabelled": len(data.unlabelled),
+        "num_val": len(data.val),
+        "num_bad_files": data.num_bad_files,
+        "bad_files": [f"{path}: {problem}" for path, problem in data.bad_files],
+        "pseudo_labels": totals,
+        "device": str(device),
+    }
+    if summary["finished"]:
+        result = _evaluate(state, data, config)
+        summary["final_eval"] = None if result is None else result.as_dict()
+        if result is not None:
+            _write_line(metrics_path, {"kind": "eval", "step": state.step, **result.as_dict()})
+    (run_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _checkpoint(path: Path, state: TrainState, sink: MetricsSink) -> None:
+    started = time.perf_counter()
+    # The data position is the step (the stream is a function of it); stored for readers.
+    save_checkpoint(path, state, extra={"data_step": state.step})
+    sink.observe_checkpoint(time.perf_counter() - started)
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["train.num_steps=50", "run.name=x"]`` -> nested dict; values are TOML literals
+    (a value that is not valid TOML is taken as a plain string)."""
+    overrides: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            value = tomllib.loads(f"value = {text.strip()}")["value"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        node = overrides
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: {part} is set twice")
+        node[parts[-1]] = value
+    return overrides
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """``omnipq train --config jobs/X.toml [--resume] [--set section.key=value ...]``."""
+    config = load_config(args.config, parse_overrides(list(getattr(args, "set", []) or [])))
+    summary = train_local(config, resume=bool(args.resume))
+    print(json.dumps({k: v for k, v in summary.items() if k != "bad_files"}, indent=2))
+    return 0

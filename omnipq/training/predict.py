@@ -1,0 +1,167 @@
+"""Inference: raw quads of a model, post-processed predictions, the dataset metric.
+
+Also the ``omnipq predict`` and ``omnipq eval`` command handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from omnipq.config import EvalConfig, ModelConfig
+from omnipq.data.batch import collate_scans
+from omnipq.data.scan import Scan
+from omnipq.training.records import EvalResult
+
+log = logging.getLogger(__name__)
+
+# Inference samples every scan with this seed, so a prediction is reproducible.
+PREDICT_SEED = 0
+POINT_CLOUD_SUFFIXES = (".ply", ".pcd")
+
+
+def _device_of(model: nn.Module) -> torch.device:
+    return next(model.parameters()).device
+
+
+@torch.no_grad()
+def predict_raw(
+    model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int = 4
+) -> dict[str, np.ndarray]:
+    """scan_id -> (Q, 9) raw final-head quads ``[c, n, w, h, score]`` (before NMS).
+
+    Each scan is first sampled to ``model_config.num_points`` with a fixed seed.
+    """
+    from omnipq.data.preprocess import sample_scan
+
+    was_training = model.training
+    model.eval()
+    device = _device_of(model)
+    out: dict[str, np.ndarray] = {}
+    try:
+        for start in range(0, len(scans), batch_size):
+            chunk = [
+                sample_scan(s, model_config.num_points, PREDICT_SEED)
+                for s in scans[start : start + batch_size]
+            ]
+            batch = collate_scans(chunk)
+            quads = model(batch.points.to(device)).final.as_quads()  # (B, Q, 9)
+            for scan_id, q in zip(batch.scan_ids, quads.cpu().numpy(), strict=True):
+                out[scan_id] = q
+    finally:
+        model.train(was_training)
+    return out
+
+
+def predict_scan(
+    model: nn.Module, scan: Scan, model_config: ModelConfig, eval_config: EvalConfig
+) -> np.ndarray:
+    """(P, 9) walls of one scan after NMS and the score threshold, highest score first."""
+    from omnipq.evaluation.metric import postprocess_quads
+
+    raw = predict_raw(model, [scan], model_config, batch_size=1)[scan.scan_id]
+    return postprocess_quads(raw, eval_config)
+
+
+def evaluate_model(
+    model: nn.Module,
+    scans: Sequence[Scan],
+    model_config: ModelConfig,
+    eval_config: EvalConfig,
+    batch_size: int = 4,
+) -> EvalResult:
+    """The layout metric of ``model`` on the labelled ``scans`` (unlabelled ones are skipped)."""
+    from omnipq.evaluation.metric import evaluate_layouts
+
+    labelled = [s for s in scans if s.walls is not None]
+    if not labelled:
+        raise ValueError("evaluate_model: no labelled scans to evaluate on")
+    predictions = predict_raw(model, labelled, model_config, batch_size)
+    ground_truth = {s.scan_id: s.walls for s in labelled}
+    return evaluate_layouts(predictions, ground_truth, eval_config)
+
+
+def eval_config_from_args(config: EvalConfig, args: argparse.Namespace) -> EvalConfig:
+    """``--score-threshold`` / ``--nms-iou`` override the checkpoint's eval section."""
+    changes = {}
+    if getattr(args, "score_threshold", None) is not None:
+        changes["score_threshold"] = float(args.score_threshold)
+    if getattr(args, "nms_iou", None) is not None:
+        changes["nms_iou"] = float(args.nms_iou)
+    return dataclasses.replace(config, **changes)
+
+
+def read_input_scans(path: str) -> list[Scan]:
+    """One scan file (npz / ply / pcd) or a folder of them; bad files are logged and skipped."""
+    from omnipq.data.scan import ScanError
+    from omnipq.data.store import read_folder, read_scan
+
+    local = Path(path)
+    if "://" not in path and local.is_dir():
+        scans = list(read_folder(path).scans)
+        for file in sorted(local.iterdir()):
+            if file.suffix.lower() in POINT_CLOUD_SUFFIXES:
+                try:
+                    scans.append(_read_point_cloud(file))
+                except ScanError as error:
+                    log.warning("skipping %s", error)
+        if not scans:
+            raise FileNotFoundError(f"{path}: no readable .npz/.ply/.pcd scans in this folder")
+        return scans
+    if local.suffix.lower() in POINT_CLOUD_SUFFIXES:
+        return [_read_point_cloud(local)]
+    return [read_scan(path)]
+
+
+def _read_point_cloud(path: Path) -> Scan:
+    from omnipq.data.pointcloud import load_point_cloud
+
+    return load_point_cloud(str(path))
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    """``omnipq predict --checkpoint CK --input PATH --output P.json``."""
+    from omnipq.evaluation.predictions import write_predictions
+    from omnipq.training.checkpoint import load_model_for_inference
+    from omnipq.training.state import resolve_device
+
+    model, config = load_model_for_inference(args.checkpoint, resolve_device("auto"))
+    eval_config = eval_config_from_args(config.eval, args)
+    scans = read_input_scans(args.input)
+    predictions = {s.scan_id: predict_scan(model, s, config.model, eval_config) for s in scans}
+    write_predictions(args.output, predictions)
+    total = sum(len(p) for p in predictions.values())
+    print(json.dumps({"output": str(args.output), "num_scans": len(scans), "num_walls": total}))
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """``omnipq eval --checkpoint CK --data DIR``: prints the metric JSON (as ``omnipq score``)."""
+    from omnipq.data.store import read_folder
+    from omnipq.training.checkpoint import load_model_for_inference
+    from omnipq.training.state import resolve_device
+
+    model, config = load_model_for_inference(args.checkpoint, resolve_device("auto"))
+    eval_config = eval_config_from_args(config.eval, args)
+    report = read_folder(args.data)
+    if report.errors:
+        # As ``omnipq score``: a score over part of the set would look like one over all of it.
+        path, problem = report.errors[0]
+        raise ValueError(
+            f"{args.data}: {report.num_bad} unreadable scans (first: {path}: {problem})"
+        )
+    unlabelled = sum(s.walls is None for s in report.scans)
+    result = evaluate_model(model, report.scans, config.model, eval_config)
+    result = dataclasses.replace(
+        result, extra={**result.extra, "num_unlabelled_skipped": unlabelled}
+    )
+    print(json.dumps(result.as_dict()))
+    return 0

@@ -1,0 +1,291 @@
+"""The one train step shared by the local loop and every Ray worker.
+
+Plain torch: no Ray, no torch.distributed. A DDP-wrapped student works because
+forward/backward go through ``state.student`` and the EMA unwraps ``.module``.
+
+Design choices (see the paper, Sec. III):
+- The QMT consistency (Eq. 3) is applied to the final head only: the teacher's
+  final head is its prediction, and the intermediate student heads are already
+  deep-supervised on labelled scans; it covers every scan of the batch
+  (labelled and unlabelled), as in Mean Teacher.
+- L_GMF = d(P(y_T), y_TR) (Eq. 5). The refined quad is matched to the nearest
+  student final-head quad by centre (Eq. 2); in asynchronous mode the refit may
+  come from an older teacher, so the refined quad's own centre is matched.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from omnipq.config import JobConfig
+from omnipq.data.batch import Batch
+from omnipq.geometry.transforms import (
+    SceneTransform,
+    apply_to_batch,
+    apply_to_prediction,
+    sample_transform,
+)
+from omnipq.losses.supervised import layout_loss
+from omnipq.model.output import QuadPrediction
+from omnipq.semi.ema import ema_momentum, update_teacher
+from omnipq.semi.gmf import select_quad_to_refine
+from omnipq.semi.qmt import (
+    consistency_loss,
+    match_teacher_to_student,
+    quad_distance,
+    sigmoid_rampup,
+)
+from omnipq.semi.refiner import PseudoLabelBank, PseudoLabelRefiner, RefinedQuad, RefineRequest
+from omnipq.training.records import StepInputs, StepMetrics
+from omnipq.training.state import TrainState
+
+# How long a synchronous step waits for its own refits before counting them as missed.
+SYNC_REFIT_TIMEOUT_S = 300.0
+SYNC_POLL_S = 0.5
+
+
+def uses_qmt(method: str) -> bool:
+    return method in ("qmt", "qmt_gmf")
+
+
+def uses_gmf(method: str) -> bool:
+    return method in ("gmf", "qmt_gmf")
+
+
+def _quad_of(prediction: QuadPrediction, b: int, q: int) -> np.ndarray:
+    """(8,) float32 ``[c, n, (w, h)]`` of quad ``q`` in scene ``b``."""
+    return (
+        torch.cat([prediction.center[b, q], prediction.normal[b, q], prediction.size[b, q]])
+        .detach()
+        .cpu()
+        .numpy()
+        .astype(np.float32)
+    )
+
+
+def request_refits(
+    teacher_raw: QuadPrediction,
+    teacher_view: Batch,
+    teacher_step: int,
+    min_score: float,
+    rng: np.random.Generator,
+) -> list[RefineRequest]:
+    """One RefineRequest per unlabelled scene whose teacher has a quad above ``min_score``.
+
+    The quad is in the scan's own frame (the untransformed teacher view), with the
+    teacher view's points and normals, so the refit does not depend on this step's T.
+    """
+    if teacher_view.normals is None:
+        raise ValueError(
+            "GMF needs point normals in the teacher view, but the batch has none; "
+            "estimate them when loading (omnipq.data.preprocess.ensure_normals) or "
+            "convert the data with --normals"
+        )
+    quadness = teacher_raw.quadness.detach()  # (B, Q)
+    # The quad choice draws from a torch generator seeded by this step's numpy rng.
+    generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    requests = []
+    for b in np.flatnonzero(~teacher_view.labelled.cpu().numpy()):
+        q = select_quad_to_refine(quadness[b].cpu(), min_score, generator)
+        if q is None:
+            continue
+        requests.append(
+            RefineRequest(
+                scan_id=teacher_view.scan_ids[b],
+                teacher_step=teacher_step,
+                quad=_quad_of(teacher_raw, b, q),
+                points=teacher_view.points[b].cpu().numpy(),
+                normals=teacher_view.normals[b].cpu().numpy(),
+            )
+        )
+    return requests
+
+
+def collect_refits(
+    refiner: PseudoLabelRefiner, requests: list[RefineRequest], asynchronous: bool
+) -> tuple[list[RefinedQuad], int]:
+    """Submit and poll. Returns (every result that came back, how many of ``requests`` did not).
+
+    Synchronous mode waits (up to SYNC_REFIT_TIMEOUT_S) for this step's own refits;
+    asynchronous mode takes whatever is ready now, from this or earlier steps.
+    """
+    if requests:
+        refiner.submit(requests)
+    if asynchronous:
+        results = list(refiner.poll(0.0))
+        mine = {(r.scan_id, r.teacher_step) for r in requests}
+        returned = sum((r.scan_id, r.teacher_step) in mine for r in results)
+        return results, len(requests) - returned
+    waiting = {(r.scan_id, r.teacher_step) for r in requests}
+    results: list[RefinedQuad] = []
+    deadline = time.monotonic() + SYNC_REFIT_TIMEOUT_S
+    while waiting and time.monotonic() < deadline:
+        for result in refiner.poll(min(SYNC_POLL_S, max(0.0, deadline - time.monotonic()))):
+            results.append(result)
+            waiting.discard((result.scan_id, result.teacher_step))
+    return results, len(waiting)
+
+
+def _bank_quad(bank: PseudoLabelBank, scan_id: str) -> np.ndarray | None:
+    entry = bank.lookup(scan_id)
+    if entry is None:
+        return None
+    quad = getattr(entry, "quad", entry)
+    return None if quad is None else np.asarray(quad, np.float32)
+
+
+def pseudo_label_loss(
+    student: QuadPrediction,
+    scan_ids: tuple[str, ...],
+    transforms: list[SceneTransform],
+    bank: PseudoLabelBank,
+    scene_mask: list[bool],
+) -> tuple[torch.Tensor, int]:
+    """Eq. (5) averaged over the masked scenes that have a refined quad in the bank.
+
+    Args:
+        student: (B, Q) final-head predictions in this step's frame.
+        scan_ids, transforms, scene_mask: B each; the mask selects the unlabelled scenes.
+
+    Returns:
+        (scalar loss, number of scenes that contributed).
+    """
+    terms = []
+    for b, scan_id in enumerate(scan_ids):
+        quad = _bank_quad(bank, scan_id) if scene_mask[b] else None
+        if quad is None:
+            continue
+        refined = torch.as_tensor(transforms[b].apply_quads(quad[None]), dtype=student.center.dtype)
+        refined = refined.to(student.center.device)  # (1, 8) in this step's frame
+        # Eq. (2): the student quad nearest to the pseudo label.
+        index = match_teacher_to_student(refined[None, :, 0:3], student.center[b : b + 1])[0, 0]
+        terms.append(
+            quad_distance(
+                student.center[b, index],
+                student.normal[b, index],
+                student.size[b, index],
+                refined[0, 0:3],
+                refined[0, 3:6],
+                refined[0, 6:8],
+            ).reshape(())
+        )
+    if not terms:
+        return student.center.new_zeros(()), 0
+    return torch.stack(terms).mean(), len(terms)
+
+
+def train_step(
+    state: TrainState,
+    inputs: StepInputs,
+    config: JobConfig,
+    refiner: PseudoLabelRefiner | None,
+    bank: PseudoLabelBank | None,
+    rng: np.random.Generator,
+) -> StepMetrics:
+    """One optimizer step: L = L_sup + lambda_QMT L_QMT + lambda_GMF L_GMF (Eq. 6), then EMA.
+
+    Args:
+        inputs: the student view (B scans, labelled first or mixed) and, for the semi
+            methods, the teacher view of the same scans sampled with another seed.
+        refiner, bank: the pseudo-label pool and the latest refit per scan (GMF only).
+        rng: this step's generator (transforms, GMF quad choice).
+    """
+    semi = config.semi
+    method = semi.method
+    device = next(state.student_module.parameters()).device
+    student_view = inputs.student_view.to(device)
+    batch_size = student_view.size
+    # One T per scene (Sec. III-A): flip / rotate / scale, applied before the student ...
+    transforms = [sample_transform(rng, config.data.augment) for _ in range(batch_size)]
+    student_batch = apply_to_batch(transforms, student_view)
+
+    state.student.train()
+    output = state.student(student_batch.points)
+    supervised = layout_loss(
+        output, student_batch.walls, student_batch.wall_mask, student_batch.labelled, config.loss
+    )
+    total = supervised.total
+
+    qmt_value = qmt_weight = distance = gmf_value = 0.0
+    requested = accepted = missed = 0
+    if method != "supervised":
+        if state.teacher is None:
+            raise ValueError(f"semi.method = {method!r} needs a teacher, the train state has none")
+        if inputs.teacher_view is None:
+            raise ValueError(f"semi.method = {method!r} needs StepInputs.teacher_view")
+        teacher_view = inputs.teacher_view.to(device)
+        state.teacher.eval()
+        with torch.no_grad():
+            teacher_raw = state.teacher(teacher_view.points).final
+        # ... and after the teacher, on its predictions (equivariance).
+        teacher_pred = apply_to_prediction(transforms, teacher_raw)
+
+        if uses_qmt(method):
+            qmt_weight = semi.qmt_weight * sigmoid_rampup(state.step, semi.qmt_rampup_steps)
+            consistency = consistency_loss(
+                output.final,
+                teacher_pred,
+                plain=semi.qmt_plain,
+                sample_mask=torch.ones(batch_size, dtype=torch.bool, device=device),
+            )
+            total = total + qmt_weight * consistency.total
+            qmt_value = float(consistency.total.detach())
+            distance = float(consistency.mean_distance)
+
+        if uses_gmf(method):
+            if refiner is None or bank is None:
+                raise ValueError(f"semi.method = {method!r} needs a pseudo-label refiner and bank")
+            requests = request_refits(
+                teacher_raw, teacher_view, state.step, semi.gmf_min_score, rng
+            )
+            results, missed = collect_refits(refiner, requests, semi.gmf_async)
+            bank.update(results)
+            requested = len(requests)
+            accepted = sum(r.quad is not None for r in results)
+            unlabelled = [not lab for lab in student_view.labelled.tolist()]
+            gmf, _ = pseudo_label_loss(
+                output.final, student_view.scan_ids, transforms, bank, unlabelled
+            )
+            total = total + semi.gmf_weight * gmf
+            gmf_value = float(gmf.detach())
+
+    state.optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    params = [p for p in state.student.parameters() if p.grad is not None]
+    max_norm = config.optim.grad_clip if config.optim.grad_clip > 0 else float("inf")
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
+    lr = float(state.optimizer.param_groups[0]["lr"])
+    state.optimizer.step()
+    state.scheduler.step()
+
+    momentum = 0.0
+    if state.teacher is not None:
+        momentum = ema_momentum(state.step, semi.ema_max_momentum)
+        update_teacher(state.teacher, state.student_module, momentum)
+    step = state.step
+    state.step += 1
+    num_labelled = int(student_view.labelled.sum())
+    return StepMetrics(
+        step=step,
+        loss=float(total.detach()),
+        supervised=float(supervised.total.detach()),
+        score=float(supervised.score.detach()),
+        center=float(supervised.center.detach()),
+        normal=float(supervised.normal.detach()),
+        size=float(supervised.size.detach()),
+        qmt=qmt_value,
+        qmt_weight=float(qmt_weight),
+        gmf=gmf_value,
+        teacher_student_distance=distance,
+        pseudo_labels_requested=requested,
+        pseudo_labels_accepted=accepted,
+        pseudo_labels_missed=missed,
+        ema_momentum=momentum,
+        lr=lr,
+        grad_norm=grad_norm,
+        num_labelled=num_labelled,
+        num_unlabelled=batch_size - num_labelled,
+    )

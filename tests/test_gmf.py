@@ -1,0 +1,405 @@
+"""Gamma Mixture Filtering: metric vs float64 numpy, EM vs scipy, refinement properties,
+and the pseudo-label refiner interface."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from omnipq.config import SemiConfig
+from omnipq.semi.gmf import (
+    GammaMixtureFit,
+    fit_gamma_mixture,
+    fixed_epsilon_keep_mask,
+    hybrid_point_quad_metric,
+    mixture_keep_mask,
+    mixture_threshold,
+    refine_quads,
+    refine_quads_from_points,
+    select_quad_to_refine,
+    weighted_gamma_mle,
+)
+from omnipq.semi.refiner import (
+    InProcessRefiner,
+    PseudoLabelBank,
+    PseudoLabelRefiner,
+    RefinedQuad,
+    RefineRequest,
+    refine_request,
+)
+
+TRUE_WALL = np.array([0.0, 0.0, 1.25, 1.0, 0.0, 0.0, 4.0, 2.5])  # x = 0 plane, y in [-2, 2]
+
+
+def _room_points(rng: np.random.Generator, num_wall=3000, num_clutter=5000, noise=0.01):
+    """The wall TRUE_WALL (points with normals of random sign) plus a perpendicular wall,
+    a floor and box-shaped clutter, all in float64."""
+    y = rng.uniform(-2, 2, num_wall)
+    z = rng.uniform(0, 2.5, num_wall)
+    wall = np.stack([rng.normal(0, noise, num_wall), y, z], 1)
+    wall_n = np.tile([1.0, 0.0, 0.0], (num_wall, 1)) * rng.choice([-1.0, 1.0], (num_wall, 1))
+    k = num_clutter // 3
+    side = np.stack([rng.uniform(0, 4, k), np.full(k, 2.0), rng.uniform(0, 2.5, k)], 1)
+    side_n = np.tile([0.0, -1.0, 0.0], (k, 1))
+    floor = np.stack([rng.uniform(0, 4, k), rng.uniform(-2, 2, k), np.zeros(k)], 1)
+    floor_n = np.tile([0.0, 0.0, 1.0], (k, 1))
+    m = num_clutter - 2 * k
+    boxes = rng.uniform([0.3, -1.8, 0.0], [3.5, 1.8, 1.0], (m, 3))
+    boxes_n = rng.normal(size=(m, 3))
+    boxes_n /= np.linalg.norm(boxes_n, axis=1, keepdims=True)
+    points = np.concatenate([wall, side, floor, boxes])
+    normals = np.concatenate([wall_n, side_n, floor_n, boxes_n])
+    return points, normals
+
+
+def _numpy_metric(points, normals, quad):
+    """Eqs. (4)-(7) per point with np.cross, float64."""
+    c, n, s = quad[:3], quad[3:6] / np.linalg.norm(quad[3:6]), quad[6:8]
+    z = np.array([0.0, 0.0, 1.0])
+    x_hat = np.cross(n, z) / np.linalg.norm(np.cross(n, z))
+    out = []
+    for p, n_p in zip(points, normals, strict=True):
+        perpendicular = abs(np.dot(p - c, n))
+        orientation = abs(1 - np.dot(n_p, n))
+        wh = np.array([abs(np.dot(p - c, x_hat)), abs(np.dot(p - c, z))])
+        out_of_quad = np.maximum(wh - s / 2, 0).sum()
+        out.append((perpendicular, orientation, out_of_quad))
+    return np.array(out)
+
+
+def _angle_deg(a, b):
+    return np.degrees(
+        np.arccos(np.clip(abs(np.dot(a, b)) / np.linalg.norm(a) / np.linalg.norm(b), 0, 1))
+    )
+
+
+def test_hybrid_metric_matches_numpy():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(3, 50, 3)) * 2
+    normals = rng.normal(size=(3, 50, 3))
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    angle = rng.uniform(0, 2 * np.pi, 3)
+    quads = np.concatenate(
+        [
+            rng.normal(size=(3, 3)),
+            np.stack([np.cos(angle), np.sin(angle), 0 * angle], 1),
+            rng.uniform(0.5, 3, (3, 2)),
+        ],
+        1,
+    )
+    metric = hybrid_point_quad_metric(
+        torch.tensor(points, dtype=torch.float32),
+        torch.tensor(normals, dtype=torch.float32),
+        torch.tensor(quads, dtype=torch.float32),
+    )
+    for m in range(3):
+        want = _numpy_metric(points[m], normals[m], quads[m])
+        np.testing.assert_allclose(metric.perpendicular[m].numpy(), want[:, 0], atol=1e-5)
+        np.testing.assert_allclose(metric.orientation[m].numpy(), want[:, 1], atol=1e-5)
+        np.testing.assert_allclose(metric.out_of_quad[m].numpy(), want[:, 2], atol=1e-5)
+        np.testing.assert_allclose(metric.total[m].numpy(), want.sum(1), atol=2e-5)
+    # A point at the quad's centre with the quad's normal has metric 0.
+    zero = hybrid_point_quad_metric(
+        torch.tensor(quads[:, None, :3]), torch.tensor(quads[:, None, 3:6]), torch.tensor(quads)
+    )
+    assert torch.all(zero.total.abs() < 1e-12)
+
+
+def test_weighted_mle_equals_scipy_with_binary_weights():
+    rng = np.random.default_rng(1)
+    x = rng.gamma(
+        shape=rng.uniform(0.5, 8, (5, 1)), scale=rng.uniform(0.1, 3, (5, 1)), size=(5, 400)
+    )
+    w = rng.random((5, 400)) < 0.6
+    shape, rate = weighted_gamma_mle(torch.tensor(x), torch.tensor(w, dtype=torch.float64))
+    for i in range(5):
+        a, _, scale = stats.gamma.fit(x[i][w[i]], floc=0)
+        assert shape[i].item() == pytest.approx(a, rel=1e-5)
+        assert rate[i].item() == pytest.approx(1 / scale, rel=1e-5)
+
+
+def _two_gamma_sample(rng, n0=3000, n1=7000, a0=2.0, b0=30.0, a1=4.0, b1=2.5):
+    x0 = rng.gamma(a0, 1 / b0, n0)
+    x1 = rng.gamma(a1, 1 / b1, n1)
+    return x0, x1
+
+
+def _scipy_mixture_log_likelihood(x, fit: GammaMixtureFit, row=0):
+    a, b, w = (t[row].numpy() for t in (fit.shape, fit.rate, fit.weight))
+    density = sum(w[k] * stats.gamma.pdf(x, a[k], scale=1 / b[k]) for k in range(2))
+    return float(np.log(density).sum())
+
+
+def test_em_recovers_a_known_two_gamma_mixture():
+    rng = np.random.default_rng(2)
+    x0, x1 = _two_gamma_sample(rng)
+    values = np.concatenate([x0, x1])
+    rng.shuffle(values)
+    fit = fit_gamma_mixture(torch.tensor(values)[None], max_iter=500, tol=1e-9)
+    assert fit.valid.item() and fit.converged.item()
+    # Each component against scipy's MLE on that component's own samples.
+    for k, samples in enumerate((x0, x1)):
+        a, _, scale = stats.gamma.fit(samples, floc=0)
+        assert fit.shape[0, k].item() == pytest.approx(a, rel=0.1)
+        assert fit.rate[0, k].item() == pytest.approx(1 / scale, rel=0.1)
+    assert fit.weight[0, 0].item() == pytest.approx(0.3, abs=0.02)
+    # The reported log-likelihood is the mixture's, evaluated independently by scipy ...
+    ll = _scipy_mixture_log_likelihood(values, fit)
+    assert fit.log_likelihood.item() == pytest.approx(ll, rel=1e-9)
+    # ... and (as an MLE) at least that of the generating parameters.
+    truth = np.log(
+        0.3 * stats.gamma.pdf(values, 2.0, scale=1 / 30)
+        + 0.7 * stats.gamma.pdf(values, 4.0, scale=1 / 2.5)
+    ).sum()
+    assert fit.log_likelihood.item() >= truth - 1e-6
+
+
+def test_em_is_batched_independently_and_masks_work():
+    rng = np.random.default_rng(3)
+    rows, masks = [], []
+    for i in range(4):
+        x0, x1 = _two_gamma_sample(rng, 200 + 50 * i, 500, a0=1.5 + i, b0=20.0)
+        row = np.concatenate([x0, x1, np.zeros(1000 - len(x0) - len(x1))])
+        rows.append(row)
+        masks.append(np.arange(1000) < len(x0) + len(x1))
+    values = torch.tensor(np.stack(rows))
+    mask = torch.tensor(np.stack(masks))
+    batched = fit_gamma_mixture(values, mask)
+    for i in range(4):
+        alone = fit_gamma_mixture(values[i : i + 1, : int(mask[i].sum())])
+        for a, b in zip(batched, alone, strict=True):
+            torch.testing.assert_close(a[i : i + 1].double(), b.double(), rtol=1e-9, atol=1e-9)
+
+
+def test_threshold_lies_between_the_modes_where_densities_cross():
+    rng = np.random.default_rng(4)
+    x0, x1 = _two_gamma_sample(rng)
+    values = torch.tensor(np.concatenate([x0, x1]))[None]
+    fit = fit_gamma_mixture(values)
+    threshold = mixture_threshold(fit).item()
+    a, b, w = (t[0].numpy() for t in (fit.shape, fit.rate, fit.weight))
+    modes = (a - 1) / b
+    assert modes[0] < threshold < modes[1]
+    d0 = w[0] * stats.gamma.pdf(threshold, a[0], scale=1 / b[0])
+    d1 = w[1] * stats.gamma.pdf(threshold, a[1], scale=1 / b[1])
+    assert d0 == pytest.approx(d1, rel=1e-6)
+    keep = mixture_keep_mask(fit, values)
+    v = values[0].numpy()
+    between = (v > a[0] / b[0]) & (v < a[1] / b[1])
+    literal = w[0] * stats.gamma.pdf(v, a[0], scale=1 / b[0]) >= w[1] * stats.gamma.pdf(
+        v, a[1], scale=1 / b[1]
+    )
+    np.testing.assert_array_equal(keep[0].numpy()[between], literal[between])
+    # Most of the belongs component is kept, most of the background is not.
+    assert keep[0, : len(x0)].float().mean() > 0.95
+    assert keep[0, len(x0) :].float().mean() < 0.05
+
+
+def test_degenerate_inputs_never_nan():
+    rng = np.random.default_rng(5)
+    n = 500
+    good = np.concatenate(_two_gamma_sample(rng, 150, 350))
+    rows = np.stack(
+        [
+            good,
+            np.full(n, 0.3),  # all equal
+            rng.gamma(2.0, 0.1, n),  # only a few of them masked in, below
+            np.zeros(n),  # zeros everywhere
+            np.where(rng.random(n) < 0.5, 0.0, rng.gamma(3.0, 0.5, n)),  # half exact zeros
+            rng.gamma(2.0, 0.1, n),  # fully masked
+        ]
+    )
+    mask = np.ones_like(rows, dtype=bool)
+    mask[2, 5:] = False
+    mask[5] = False
+    values, mask_t = torch.tensor(rows), torch.tensor(mask)
+    fit = fit_gamma_mixture(values, mask_t)
+    for field in fit:
+        assert not torch.isnan(field.double()).any()
+    assert torch.isfinite(
+        torch.cat([fit.shape, fit.rate, fit.weight, fit.log_likelihood[:, None]], 1)
+    ).all()
+    assert fit.valid.tolist()[:4] == [True, False, False, False]
+    assert not fit.valid[5]
+    assert not (fit.converged & ~fit.valid).any()
+    keep = mixture_keep_mask(fit, values, mask_t)
+    assert not keep[5].any()
+    threshold = mixture_threshold(fit)
+    assert not torch.isnan(threshold).any()
+    # float32 input works too and gives the same result.
+    fit32 = fit_gamma_mixture(values[:1].float())
+    assert fit32.valid.item()
+    torch.testing.assert_close(fit32.shape, fit.shape[:1], rtol=1e-4, atol=1e-6)
+
+
+def test_size_from_uniform_rectangle():
+    rng = np.random.default_rng(6)
+    w, h, n = 4.0, 2.5, 3000
+    angle = 0.7
+    normal = np.array([np.cos(angle), np.sin(angle), 0.0])
+    tangent = np.array([normal[1], -normal[0], 0.0])
+    center = np.array([1.0, -2.0, 1.4])
+    rows = 32
+    u = rng.uniform(-w / 2, w / 2, (rows, n))
+    v = rng.uniform(-h / 2, h / 2, (rows, n))
+    points = center + u[..., None] * tangent + v[..., None] * np.array([0, 0, 1.0])
+    normals = np.broadcast_to(normal, points.shape)
+    quad = np.concatenate([center + 0.3, normal, [1.0, 1.0]])
+    quads = torch.tensor(np.tile(quad, (rows, 1)))
+    refined = refine_quads_from_points(
+        torch.tensor(points),
+        torch.tensor(normals.copy()),
+        torch.ones(rows, n, dtype=torch.bool),
+        quads,
+        16,
+        torch.Generator().manual_seed(0),
+    ).numpy()
+    # mean_i q(tau_i) / tau_i is unbiased for the uniform model (so the factor 2 is right) but
+    # heavy-tailed through small tau_i: check the mean tightly and the spread loosely.
+    for column, truth in ((6, w), (7, h)):
+        error = refined[:, column] / truth - 1
+        assert abs(error.mean()) < 0.01
+        assert np.median(np.abs(error)) < 0.03
+        assert np.abs(error).max() < 0.2
+    np.testing.assert_allclose(refined[:, :3], np.broadcast_to(center, (rows, 3)), atol=0.05)
+    np.testing.assert_allclose(np.abs(refined[:, 3:6] @ normal), 1.0, atol=1e-9)
+    # Nothing kept: the teacher quad comes back unchanged.
+    none = refine_quads_from_points(
+        torch.tensor(points[:1]),
+        torch.tensor(normals[:1].copy()),
+        torch.zeros(1, n, dtype=torch.bool),
+        quads[:1],
+        4,
+    )
+    torch.testing.assert_close(none, quads[:1])
+
+
+PERTURBED_WALL = np.array([0.08, 0.25, 1.1, np.cos(0.1), np.sin(0.1), 0.0, 3.4, 2.1])
+
+
+def _refine_room(gmf_filter: str):
+    rng = np.random.default_rng(7)
+    points, normals = _room_points(rng)
+    config = SemiConfig(gmf_filter=gmf_filter)
+    return config, refine_quads(
+        torch.tensor(points[None], dtype=torch.float32),
+        torch.tensor(normals[None], dtype=torch.float32),
+        None,
+        torch.tensor(PERTURBED_WALL[None], dtype=torch.float32),
+        config,
+        torch.Generator().manual_seed(0),
+    )
+
+
+def test_mixture_refinement_moves_a_perturbed_wall_towards_the_truth():
+    config, result = _refine_room("mixture")
+    perturbed = PERTURBED_WALL
+    assert result.valid.item()
+    assert result.num_kept.item() >= config.gmf_min_points
+    refined = result.quads[0].double().numpy()
+    assert np.linalg.norm(refined[:3] - TRUE_WALL[:3]) < 0.5 * np.linalg.norm(
+        perturbed[:3] - TRUE_WALL[:3]
+    )
+    assert _angle_deg(refined[3:6], TRUE_WALL[3:6]) < 0.5 * _angle_deg(
+        perturbed[3:6], TRUE_WALL[3:6]
+    )
+    assert (
+        np.abs(refined[6:] - TRUE_WALL[6:]).sum()
+        < 0.5 * np.abs(perturbed[6:] - TRUE_WALL[6:]).sum()
+    )
+    assert np.isfinite(result.threshold.item())
+
+
+def test_mixture_filter_beats_the_fixed_epsilon_on_a_cluttered_room():
+    # Table 5's claim on one synthetic room: a plane-distance epsilon also keeps the floor and
+    # the adjacent wall's strips near the (infinite) plane, the hybrid metric + mixture does not.
+    _, mixture = _refine_room("mixture")
+    _, fixed = _refine_room("fixed")
+    assert fixed.valid.item() and fixed.threshold.item() == pytest.approx(0.2)
+    errors = [
+        np.linalg.norm(r.quads[0, :3].double().numpy() - TRUE_WALL[:3]) for r in (mixture, fixed)
+    ]
+    assert errors[0] < errors[1]
+
+
+def test_refine_quads_flags_an_empty_neighbourhood():
+    rng = np.random.default_rng(8)
+    points = rng.uniform(-5, 5, (1, 400, 3))
+    normals = rng.normal(size=(1, 400, 3))
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    quad = torch.tensor([[0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 2.0]])
+    result = refine_quads(
+        torch.tensor(points, dtype=torch.float32),
+        torch.tensor(normals, dtype=torch.float32),
+        None,
+        quad,
+        SemiConfig(),
+    )
+    assert not result.valid.item()  # fewer than gmf_min_points = 300 kept
+    assert torch.isfinite(result.quads).all()
+
+
+def test_candidate_cap_and_fixed_mask():
+    rng = np.random.default_rng(9)
+    points, normals = _room_points(rng, 2000, 2000)
+    config = SemiConfig(gmf_num_candidates=1000, gmf_min_points=50)
+    result = refine_quads(
+        torch.tensor(points[None]),
+        torch.tensor(normals[None]),
+        None,
+        torch.tensor(TRUE_WALL[None]),
+        config,
+        torch.Generator().manual_seed(1),
+    )
+    assert result.num_kept.item() <= 1000
+    perpendicular = torch.tensor([[0.1, 0.2, 0.3]])
+    assert fixed_epsilon_keep_mask(perpendicular, 0.2).tolist() == [[True, True, False]]
+
+
+def test_select_quad_to_refine():
+    scores = torch.tensor([0.05, 0.5, 0.02, 0.9, 0.1])
+    g = torch.Generator().manual_seed(0)
+    picks = {select_quad_to_refine(scores, 0.1, g) for _ in range(50)}
+    assert picks == {1, 3}
+    assert select_quad_to_refine(torch.tensor([0.01, 0.1]), 0.1) is None
+
+
+def test_refiner_protocol_and_bank():
+    rng = np.random.default_rng(10)
+    points, normals = _room_points(rng, 1500, 2000)
+    quad = np.array([0.05, 0.1, 1.2, 1.0, 0.0, 0.0, 3.6, 2.3], dtype=np.float32)
+    config = SemiConfig()
+    refiner = InProcessRefiner(config, seed=0)
+    assert isinstance(refiner, PseudoLabelRefiner)
+    requests = [
+        RefineRequest("scan_a", 10, quad, points.astype(np.float32), normals.astype(np.float32)),
+        RefineRequest(
+            "scan_b", 10, quad, points[:100].astype(np.float32), normals[:100].astype(np.float32)
+        ),
+    ]
+    refiner.submit(requests)
+    assert refiner.queue_depth == 0
+    results = refiner.poll()
+    assert [r.scan_id for r in results] == ["scan_a", "scan_b"]
+    assert refiner.poll() == []
+    good, bad = results
+    assert good.quad is not None and good.quad.shape == (8,) and good.num_kept >= 300
+    assert np.linalg.norm(good.quad[:3] - TRUE_WALL[:3]) < np.linalg.norm(quad[:3] - TRUE_WALL[:3])
+    assert bad.quad is None and good.seconds > 0
+    # The same pure function the actors call gives the same answer with the same seed.
+    again = refine_request(requests[0], config, torch.Generator().manual_seed(0))
+    np.testing.assert_array_equal(again.quad, good.quad)
+    refiner.close()
+
+    bank = PseudoLabelBank()
+    assert bank.update(results) == 1
+    assert bank.lookup("scan_b") is None
+    newer = RefinedQuad("scan_a", 20, good.quad + 1, 400, 0.1)
+    older = RefinedQuad("scan_a", 5, good.quad - 1, 400, 0.1)
+    failed = RefinedQuad("scan_a", 30, None, 3, 0.1)
+    bank.update([newer, older, failed])
+    assert bank.lookup("scan_a") is newer
+    assert bank.lookup("scan_a", min_teacher_step=25) is None
+    assert len(bank) == 1 and "scan_a" in bank

@@ -1,0 +1,254 @@
+"""The local loop: data split, exact resume, overfitting, no Ray, predict/eval."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+# The tiny model and the box rooms are shared with the train-step tests (same folder,
+# importable under pytest's default rootdir-based import mode).
+from test_train_step import box_room, tiny_config  # noqa: E402
+
+from omnipq.config import JobConfig, config_to_dict, load_config
+from omnipq.data.store import read_folder, write_scan
+from omnipq.evaluation.predictions import read_predictions, score_predictions
+from omnipq.training.checkpoint import load_model_for_inference
+from omnipq.training.data import load_local_data, split_labelled
+from omnipq.training.local import parse_overrides, run_train, train_local
+from omnipq.training.predict import evaluate_model, predict_scan, run_eval, run_predict
+
+
+def write_rooms(
+    folder: Path, num: int, seed: int, labelled: bool = True, prefix: str = "room"
+) -> list[str]:
+    rng = np.random.default_rng(seed)
+    ids = []
+    for i in range(num):
+        scan = box_room(rng, f"{prefix}{i:02d}", labelled=labelled)
+        write_scan(scan, str(folder))
+        ids.append(scan.scan_id)
+    return ids
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("data")
+    write_rooms(root / "train", 4, seed=10)
+    write_rooms(root / "val", 2, seed=11, prefix="val")
+    (root / "train" / "broken.npz").write_bytes(b"not an npz")
+    return {"train": root / "train", "val": root / "val", "root": root}
+
+
+def job(dataset, tmp_path: Path, method: str = "qmt", **train) -> JobConfig:
+    config = tiny_config(method)
+    data = replace(
+        config.data, train=str(dataset["train"]), val=str(dataset["val"]), labelled_fraction=0.5
+    )
+    values = dict(num_steps=6, batch_size=2, eval_every=0, checkpoint_every=3, log_every=1, seed=0)
+    values.update(train)
+    return replace(
+        config,
+        data=data,
+        run=replace(config.run, name="run", out_dir=str(tmp_path)),
+        train=replace(config.train, **values),
+    )
+
+
+def test_split_takes_the_first_sorted_ids(dataset):
+    scans = read_folder(str(dataset["train"])).scans
+    labelled, rest = split_labelled(list(reversed(scans)), 0.5)
+    assert [s.scan_id for s in labelled] == ["room00", "room01"]
+    assert [s.scan_id for s in rest] == ["room02", "room03"]
+
+
+def test_local_data_strips_walls_and_counts_bad_files(dataset, tmp_path):
+    data = load_local_data(job(dataset, tmp_path, "qmt"))
+    assert [s.scan_id for s in data.labelled] == ["room00", "room01"]
+    assert [s.scan_id for s in data.unlabelled] == ["room02", "room03"]
+    assert all(s.walls is None for s in data.unlabelled)  # the files had walls
+    assert data.num_bad_files == 1 and "broken.npz" in data.bad_files[0][0]
+    supervised = load_local_data(job(dataset, tmp_path, "supervised"))
+    assert supervised.unlabelled == ()
+
+
+def test_parse_overrides_reads_toml_literals():
+    got = parse_overrides(
+        [
+            "train.num_steps=50",
+            "run.name=demo",
+            "semi.qmt_plain=true",
+            "optim.lr=1e-3",
+            'data.train="a b"',
+        ]
+    )
+    assert got == {
+        "train": {"num_steps": 50},
+        "run": {"name": "demo"},
+        "semi": {"qmt_plain": True},
+        "optim": {"lr": 1e-3},
+        "data": {"train": "a b"},
+    }
+
+
+@pytest.mark.slow
+def test_resume_is_an_exact_continuation(dataset, tmp_path):
+    straight = job(dataset, tmp_path / "a")
+    summary = train_local(straight, resume=False, progress=False)
+    assert summary["steps"] == 6 and summary["num_bad_files"] == 1
+
+    split = job(dataset, tmp_path / "b")
+    first = train_local(split, resume=False, progress=False, max_steps_this_run=3)
+    assert first["steps"] == 3 and not first["finished"]
+    second = train_local(split, resume=True, progress=False)
+    assert second["resumed_from"] == 3 and second["steps"] == 6
+
+    def final(config):
+        payload = torch.load(config.run_dir / "checkpoint.pt", weights_only=True)
+        return payload["student"], payload["teacher"]
+
+    for a, b in zip(final(straight), final(split), strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+
+    def losses(config):
+        lines = [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
+        return {x["step"]: x["loss"] for x in lines if x["kind"] == "train"}
+
+    a, b = losses(straight), losses(split)
+    assert [a[k] for k in range(3, 6)] == [b[k] for k in range(3, 6)]
+    assert summary["final_eval"] == second["final_eval"]
+
+
+@pytest.mark.slow
+def test_local_loop_overfits_two_rooms(dataset, tmp_path):
+    config = job(dataset, tmp_path, "supervised", num_steps=60, checkpoint_every=0, eval_every=30)
+    config = replace(
+        config,
+        optim=replace(config.optim, lr=5e-3, decoder_lr=5e-3, grad_clip=1.0),
+        data=replace(config.data, augment=replace(config.data.augment, rotate=False)),
+    )
+    summary = train_local(config, resume=False, progress=False)
+    lines = [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
+    losses = [x["loss"] for x in lines if x["kind"] == "train"]
+    assert len(losses) == 60
+    first, last = np.mean(losses[:5]), np.mean(losses[-5:])
+    assert last < 0.6 * first, (first, last)
+    assert any(x["kind"] == "eval" and x["step"] == 30 for x in lines)
+    written = json.loads((config.run_dir / "metrics.json").read_text())
+    for key in ("precision", "recall", "f1", "strict_f1"):
+        assert 0.0 <= written["final_eval"][key] <= 1.0
+    assert written["method"] == "supervised" and written["scans_per_second"] > 0
+    assert summary["num_labelled"] == 2
+
+    # predict + score of the written file == eval, through independent code paths
+    checkpoint = config.run_dir / "checkpoint.pt"
+    model, loaded = load_model_for_inference(checkpoint)
+    val = read_folder(str(dataset["val"])).scans
+    direct = evaluate_model(model, val, loaded.model, loaded.eval)
+    out = tmp_path / "pred.json"
+    run_predict(
+        argparse.Namespace(
+            checkpoint=str(checkpoint),
+            input=str(dataset["val"]),
+            output=str(out),
+            score_threshold=None,
+            nms_iou=None,
+        )
+    )
+    predictions = read_predictions(str(out))
+    assert set(predictions) == {"val00", "val01"}
+    for scan in val:
+        kept = predict_scan(model, scan, loaded.model, loaded.eval)
+        assert kept.shape[1] == 9 and (kept[:, 8] > loaded.eval.score_threshold).all()
+        np.testing.assert_allclose(predictions[scan.scan_id], kept, rtol=1e-6, atol=1e-6)
+    scored = score_predictions(predictions, str(dataset["val"]), loaded.eval)
+    assert (scored.tp, scored.num_pred, scored.num_gt) == (
+        direct.tp,
+        direct.num_pred,
+        direct.num_gt,
+    )
+    assert direct.as_dict()["f1"] == written["final_eval"]["f1"]
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
+    return repr(value)
+
+
+def write_job(config: JobConfig, path: Path) -> Path:
+    lines = []
+    for section, values in config_to_dict(config).items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+    assert load_config(path) == config
+    return path
+
+
+@pytest.mark.slow
+def test_cli_train_does_not_import_ray(dataset, tmp_path):
+    path = write_job(job(dataset, tmp_path, "qmt_gmf", num_steps=100), tmp_path / "job.toml")
+    code = (
+        "import argparse, sys\n"
+        "from omnipq.training.local import run_train\n"
+        f"run_train(argparse.Namespace(config={str(path)!r}, resume=False, "
+        "set=['train.num_steps=2', 'run.name=\"norayrun\"']))\n"
+        "assert 'ray' not in sys.modules, sorted(m for m in sys.modules if m.startswith('ray'))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((tmp_path / "norayrun" / "metrics.json").read_text())
+    assert summary["steps"] == 2 and summary["gmf_mode"] == "sync"
+    assert summary["pseudo_labels"]["requested"] > 0
+
+    # omnipq eval prints the metric JSON
+    checkpoint = tmp_path / "norayrun" / "checkpoint.pt"
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import argparse; from omnipq.training.predict import run_eval; "
+            f"run_eval(argparse.Namespace(checkpoint={str(checkpoint)!r}, "
+            f"data={str(dataset['val'])!r}, score_threshold=None, nms_iou=None))",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["num_scans"] == 2 and result["num_gt"] == 8
+
+
+def test_run_eval_rejects_unreadable_data(dataset, tmp_path):
+    from omnipq.training.checkpoint import save_checkpoint
+    from omnipq.training.state import build_train_state
+
+    config = job(dataset, tmp_path, "supervised")
+    save_checkpoint(tmp_path / "ck.pt", build_train_state(config, "cpu"), {})
+    with pytest.raises(ValueError, match="unreadable"):
+        run_eval(
+            argparse.Namespace(
+                checkpoint=str(tmp_path / "ck.pt"),
+                data=str(dataset["train"]),
+                score_threshold=None,
+                nms_iou=None,
+            )
+        )
+    assert callable(run_train)

@@ -1,0 +1,189 @@
+"""PQTransformer: shapes, output invariants, order independence, gradients, determinism."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import pytest
+import torch
+
+from omnipq.config import ModelConfig, SetAbstractionConfig, model_preset
+from omnipq.model.output import LayoutOutput
+from omnipq.model.pq_transformer import (
+    SamplingPlan,
+    build_model,
+    count_parameters,
+    horizontal_unit_normal,
+    run_model_info,
+)
+
+
+def tiny_config(**overrides) -> ModelConfig:
+    """A debug-size model that runs in well under a second."""
+    values = dict(
+        num_points=512,
+        set_abstraction=(
+            SetAbstractionConfig(128, 0.5, 8, (16, 16)),
+            SetAbstractionConfig(64, 0.8, 8, (32, 32)),
+            SetAbstractionConfig(32, 1.2, 8, (32, 32)),
+            SetAbstractionConfig(16, 1.6, 8, (32, 32)),
+        ),
+        fp_channels=32,
+        num_proposals=16,
+        d_model=32,
+        num_layers=2,
+        num_heads=4,
+        ffn_dim=64,
+        dropout=0.1,
+    )
+    values.update(overrides)
+    return ModelConfig(**values)
+
+
+def room_points(batch: int, num: int, seed: int = 0) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    return torch.rand(batch, num, 3, generator=generator) * torch.tensor([6.0, 5.0, 3.0])
+
+
+def check_output(out: LayoutOutput, config: ModelConfig, batch: int) -> None:
+    seeds = config.set_abstraction[1].num_centers
+    q = config.num_proposals
+    assert len(out.heads) == config.num_layers + 1
+    assert out.seed_xyz.shape == (batch, seeds, 3)
+    assert out.proposal_xyz.shape == (batch, q, 3)
+    for head in out.heads:
+        assert head.score_logits.shape == (batch, q, 2)
+        assert head.center.shape == (batch, q, 3)
+        assert head.normal.shape == (batch, q, 3)
+        assert head.size.shape == (batch, q, 2)
+        torch.testing.assert_close(head.normal.norm(dim=-1), torch.ones(batch, q))
+        assert torch.all(head.normal[..., 2] == 0)
+        assert torch.all(head.size > 0)
+    assert out.final.as_quads().shape == (batch, q, 9)
+
+
+def test_tiny_model_shapes_and_invariants():
+    config = tiny_config()
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    with torch.no_grad():
+        out = model(room_points(2, config.num_points))
+    check_output(out, config, 2)
+
+
+def test_small_preset_shapes():
+    config = ModelConfig(**model_preset("small"))
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    with torch.no_grad():
+        out = model(room_points(1, config.num_points))
+    check_output(out, config, 1)
+
+
+@pytest.mark.slow
+def test_paper_preset_shapes_at_reduced_points():
+    # 4096 input points instead of 40k keep it a few seconds; every layer is paper-size.
+    config = dataclasses.replace(ModelConfig(**model_preset("paper")), num_points=4096)
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    with torch.no_grad():
+        out = model(room_points(1, config.num_points))
+    check_output(out, config, 1)
+
+
+def test_seeds_and_proposals_are_input_points():
+    config = tiny_config()
+    model = build_model(config).eval()
+    points = room_points(1, config.num_points)
+    with torch.no_grad():
+        out = model(points)
+    # Each seed and proposal is one of the input points (FPS only ever selects).
+    for xyz in (out.seed_xyz[0], out.proposal_xyz[0]):
+        assert (xyz[:, None] == points[0][None]).all(-1).any(-1).all()
+
+
+def _permute_plan(plan: SamplingPlan, perm: torch.Tensor) -> SamplingPlan:
+    """Re-express the level-1 indices for the input stored in order ``points[:, perm]``."""
+    inverse = torch.empty_like(perm)
+    inverse[perm] = torch.arange(len(perm))
+    center = (inverse[plan.center_idx[0]],) + plan.center_idx[1:]
+    group = (inverse[plan.group_idx[0]],) + plan.group_idx[1:]
+    return SamplingPlan(center, group, plan.proposal_idx)
+
+
+def test_output_does_not_depend_on_input_storage_order():
+    # FPS depends on the order (start index, ties), so the same sampling is imposed through
+    # the plan; everything learned must then be exactly order independent.
+    config = tiny_config()
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    points = room_points(2, config.num_points, seed=1)
+    perm = torch.randperm(config.num_points, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        plan = model.plan_sampling(points)
+        ref = model(points, plan)
+        out = model(points[:, perm], _permute_plan(plan, perm))
+    for a, b in zip(ref.heads, out.heads, strict=True):
+        for x, y in zip(a, b, strict=True):
+            torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+
+
+def test_gradient_reaches_every_parameter():
+    config = tiny_config(dropout=0.0)
+    torch.manual_seed(0)
+    model = build_model(config).train()
+    out = model(room_points(2, config.num_points))
+    loss = sum(
+        h.score_logits.sum() + h.center.sum() + h.normal[..., :2].pow(3).sum() + h.size.sum()
+        for h in out.heads
+    )
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_cpu_determinism_with_fixed_seed():
+    config = tiny_config()
+    points = room_points(2, config.num_points, seed=2)
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(123)
+        model = build_model(config).train()  # dropout active: the seed must fix it too
+        out = model(points)
+        out.final.as_quads().sum().backward()
+        outs.append((out, [p.grad.clone() for p in model.parameters() if p.grad is not None]))
+    (a, grads_a), (b, grads_b) = outs
+    for x, y in zip(a.final, b.final, strict=True):
+        assert torch.equal(x, y)
+    assert all(torch.equal(x, y) for x, y in zip(grads_a, grads_b, strict=True))
+
+
+def test_horizontal_unit_normal_is_per_quad_and_safe_at_zero():
+    raw = torch.tensor([[3.0, 4.0, 7.0], [0.0, 0.0, 1.0], [-1e-3, 0.0, 0.0]], requires_grad=True)
+    normal = horizontal_unit_normal(raw)
+    torch.testing.assert_close(
+        normal, torch.tensor([[0.6, 0.8, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    )
+    normal.sum().backward()
+    assert torch.isfinite(raw.grad).all()
+
+
+def test_two_level_backbone_has_no_fp_layer():
+    config = tiny_config(set_abstraction=tiny_config().set_abstraction[:2], fp_channels=24)
+    model = build_model(config).eval()
+    assert len(model.feature_propagation) == 0
+    with torch.no_grad():
+        check_output(model(room_points(1, config.num_points)), config, 1)
+
+
+def test_count_parameters_and_model_info(capsys):
+    model = build_model(tiny_config())
+    assert count_parameters(model) == sum(p.numel() for p in model.parameters())
+    run_model_info(argparse.Namespace(preset=None))
+    printed = capsys.readouterr().out
+    for name in ("small", "paper"):
+        config = ModelConfig(**model_preset(name))
+        assert f"{count_parameters(build_model(config)):,}" in printed

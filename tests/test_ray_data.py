@@ -1,0 +1,92 @@
+"""Ray Data pipeline: a pool bigger than the object store streams through, bad files are
+counted and skipped, labelled = first int(N p) sorted ids, every good scan once per pass."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from omnipq.config import DataConfig, RayConfig  # noqa: E402
+from omnipq.data.scan import Scan  # noqa: E402
+from omnipq.data.store import write_scan  # noqa: E402
+from omnipq.distributed.data import labelled_split, resolve_pools, scan_dataset  # noqa: E402
+from omnipq.distributed.ledger import RunLedger  # noqa: E402
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+OBJECT_STORE_MB = 80
+NUM_POINTS_PER_SCAN = 250_000  # (N, 3) points + normals + colours: 6.75 MB per file
+NUM_GOOD, NUM_BAD = 26, 3  # 175 MB of scans, > 2x the object store
+
+
+def test_labelled_split_is_first_int_n_p_of_sorted_ids():
+    paths = [f"/d/scene{i:04d}_00.npz" for i in (5, 3, 9, 1, 7, 2, 8)]
+    labelled, rest = labelled_split(paths, 0.3)
+    ids = sorted(paths)
+    assert labelled == ids[: int(7 * 0.3)] and rest == ids[int(7 * 0.3) :]
+
+
+@pytest.fixture(scope="module")
+def big_pool(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("pool")
+    rng = np.random.default_rng(0)
+    for i in range(NUM_GOOD):
+        points = rng.uniform(-3, 3, (NUM_POINTS_PER_SCAN, 3)).astype(np.float32)
+        normals = rng.normal(size=(NUM_POINTS_PER_SCAN, 3)).astype(np.float32)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        colors = rng.integers(0, 255, (NUM_POINTS_PER_SCAN, 3), dtype=np.uint8)
+        walls = np.array([[1, 0, 1, 1, 0, 0, 4, 2.5]], np.float32)
+        write_scan(Scan(f"scan{i:03d}", points, colors, normals, walls), str(folder))
+    (folder / "bad_empty.npz").write_bytes(b"")
+    (folder / "bad_truncated.npz").write_bytes((folder / "scan000.npz").read_bytes()[:5000])
+    (folder / "bad_npy.npz").write_bytes(b"\x93NUMPY not a zip")
+    return folder
+
+
+def test_pool_bigger_than_object_store_streams(big_pool):
+    pool_mb = sum(p.stat().st_size for p in big_pool.iterdir()) / 2**20
+    assert pool_mb > 2 * OBJECT_STORE_MB
+    os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
+    ray.init(
+        address="local",
+        num_cpus=2,
+        object_store_memory=OBJECT_STORE_MB * 2**20,
+        include_dashboard=False,
+        log_to_driver=False,
+    )
+    try:
+        ledger = RunLedger.remote()
+        pools = resolve_pools(DataConfig(train=str(big_pool), labelled_fraction=1.0), "supervised")
+        assert len(pools.labelled) == NUM_GOOD + NUM_BAD and pools.filesystem is None
+        ds = scan_dataset(
+            pools.labelled,
+            None,
+            num_points=128,
+            base_seed=0,
+            drop_walls=False,
+            need_normals=False,
+            ray_config=RayConfig(cpus_per_data_task=0.5),
+            ledger=ledger,
+        )
+        for _ in range(2):  # two passes: each good scan exactly once per pass
+            seen = []
+            for batch in ds.iter_batches(batch_size=4, batch_format="numpy"):
+                assert batch["student_points"].shape[1:] == (128, 3)
+                assert batch["ok"].all()
+                seen += list(batch["scan_id"])
+                # Both views are subsets of the scan's points, drawn with different seeds.
+                assert not np.array_equal(batch["student_points"], batch["teacher_points"])
+            assert sorted(seen) == [f"scan{i:03d}" for i in range(NUM_GOOD)]
+        summary = ray.get(ledger.summary.remote())
+        assert sorted(Path(p).name for p, _ in summary.bad_files) == [
+            "bad_empty.npz",
+            "bad_npy.npz",
+            "bad_truncated.npz",
+        ]
+    finally:
+        ray.shutdown()

@@ -1,0 +1,124 @@
+"""The GMF actor pool against the pure refit: same protocol, bounded, fault tolerant."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from omnipq.config import RayConfig, SemiConfig  # noqa: E402
+from omnipq.distributed.gmf_pool import GmfActorPool  # noqa: E402
+from omnipq.semi.refiner import PseudoLabelBank, PseudoLabelRefiner, RefineRequest  # noqa: E402
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+SEMI = SemiConfig(gmf_num_candidates=2000, gmf_min_points=100)
+WALL_X = 1.5  # the true wall is the plane x = 1.5, normal +-x
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
+    ray.init(address="local", num_cpus=4, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def wall_request(scan_id: str, step: int, seed: int) -> RefineRequest:
+    """A wall x = WALL_X (noise 1 cm) plus uniform clutter; the teacher quad is 10 cm off."""
+    rng = np.random.default_rng(seed)
+    n_wall, n_clutter = 3000, 1500
+    wall = np.stack(
+        [
+            WALL_X + rng.normal(0, 0.01, n_wall),
+            rng.uniform(-2, 2, n_wall),
+            rng.uniform(0, 2.5, n_wall),
+        ],
+        1,
+    )
+    clutter = rng.uniform([-1.5, -2, 0], [1.0, 2, 2.5], (n_clutter, 3))
+    clutter_n = rng.normal(size=(n_clutter, 3))
+    clutter_n /= np.linalg.norm(clutter_n, axis=1, keepdims=True)
+    normals = np.concatenate([np.tile([1.0, 0, 0], (n_wall, 1)), clutter_n])
+    quad = np.array([WALL_X + 0.1, 0.0, 1.25, 1.0, 0.0, 0.0, 4.0, 2.5], np.float32)
+    return RefineRequest(
+        scan_id,
+        step,
+        quad,
+        np.concatenate([wall, clutter]).astype(np.float32),
+        normals.astype(np.float32),
+    )
+
+
+def drain(pool: GmfActorPool, expected: int, deadline_s: float = 120.0) -> list:
+    results, end = [], time.monotonic() + deadline_s
+    while len(results) < expected and pool.queue_depth and time.monotonic() < end:
+        results += pool.poll(1.0)
+    return results
+
+
+def test_pool_refines_like_the_closed_form_wall(ray_cluster):
+    config = RayConfig(
+        num_gmf_actors=2, cpus_per_gmf_actor=0.5, gmf_queue_size=8, gmf_timeout_s=120
+    )
+    pool = GmfActorPool(SEMI, config, seed=0)
+    assert isinstance(pool, PseudoLabelRefiner)
+    requests = [wall_request(f"scan{i}", 7, seed=i) for i in range(4)]
+    assert pool.submit(requests) == 4
+    results = drain(pool, 4)
+    pool.close()
+    assert sorted((r.scan_id, r.teacher_step) for r in results) == [
+        (f"scan{i}", 7) for i in range(4)
+    ]
+    for result in results:
+        assert result.quad is not None
+        # The refit moved the centre onto the true plane (it started 10 cm off).
+        assert abs(result.quad[0] - WALL_X) < 0.05
+        assert abs(abs(result.quad[3]) - 1.0) < 1e-3
+    bank = PseudoLabelBank()
+    assert bank.update(results) == 4
+    assert pool.stats.completed == 4 and pool.stats.mean_latency_s > 0
+
+
+def test_queue_bound_drops_and_counts(ray_cluster):
+    config = RayConfig(
+        num_gmf_actors=1, cpus_per_gmf_actor=0.5, gmf_queue_size=2, gmf_timeout_s=120
+    )
+    pool = GmfActorPool(SEMI, config, seed=0)
+    accepted = pool.submit([wall_request(f"s{i}", 0, seed=i) for i in range(5)])
+    assert accepted == 2 and pool.queue_depth == 2
+    assert pool.stats.dropped_queue_full == 3
+    assert len(drain(pool, 2)) == 2
+    pool.close()
+
+
+def test_timeout_abandons_and_counts(ray_cluster):
+    config = RayConfig(
+        num_gmf_actors=1, cpus_per_gmf_actor=0.5, gmf_queue_size=4, gmf_timeout_s=0.01
+    )
+    pool = GmfActorPool(SEMI, config, seed=0)
+    pool.submit([wall_request("late", 0, seed=0)])
+    time.sleep(0.05)
+    results = pool.poll(0.0)
+    assert results == [] and pool.queue_depth == 0 and pool.stats.timed_out == 1
+    pool.close()
+
+
+def test_killed_actor_work_is_retried_on_another(ray_cluster):
+    config = RayConfig(
+        num_gmf_actors=2, cpus_per_gmf_actor=0.5, gmf_queue_size=8, gmf_timeout_s=120
+    )
+    pool = GmfActorPool(SEMI, config, seed=0)
+    requests = [wall_request(f"k{i}", 3, seed=10 + i) for i in range(4)]
+    pool.submit(requests)
+    ray.kill(pool.actors[0], no_restart=True)
+    results = drain(pool, 4)
+    stats = pool.stats
+    pool.close()
+    assert sorted(r.scan_id for r in results) == [f"k{i}" for i in range(4)]
+    assert stats.actor_deaths >= 1 and stats.retried >= 1
+    assert all(r.quad is not None and abs(r.quad[0] - WALL_X) < 0.05 for r in results)

@@ -1,0 +1,142 @@
+"""`ray start --head` on loopback + `jobs/submit.sh`: the smoke job succeeds, locally and
+with its pools read from and its checkpoints written to a moto S3 server."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ray")
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def head(s3_server, tmp_path_factory):
+    """A head node started by this test (stopped by its process group, not `ray stop`)."""
+    env = dict(
+        os.environ,
+        AWS_ENDPOINT_URL=s3_server,
+        RAY_DISABLE_USAGE_STATS="1",
+        PATH=f"{BIN}:{os.environ['PATH']}",
+    )
+    dash = _free_port()
+    tmp = tmp_path_factory.mktemp("ray-head")
+    proc = subprocess.Popen(
+        [
+            str(BIN / "ray"),
+            "start",
+            "--head",
+            "--block",
+            "--node-ip-address=127.0.0.1",
+            f"--port={_free_port()}",
+            "--num-cpus=2",
+            "--dashboard-host=127.0.0.1",
+            f"--dashboard-port={dash}",
+            "--disable-usage-stats",
+            f"--temp-dir={tmp}",
+        ],
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    address = f"http://127.0.0.1:{dash}"
+    env["RAY_ADDRESS"] = address
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        ok = (
+            subprocess.run(
+                [str(BIN / "ray"), "job", "list", "--address", address],
+                env=env,
+                capture_output=True,
+            ).returncode
+            == 0
+        )
+        if ok:
+            break
+        time.sleep(2)
+    else:
+        os.killpg(proc.pid, signal.SIGTERM)
+        pytest.fail("the Ray head did not come up")
+    yield env
+    os.killpg(proc.pid, signal.SIGTERM)
+    proc.wait(timeout=60)
+
+
+def submit(env: dict, *args: str) -> dict:
+    run = subprocess.run(
+        [str(REPO / "jobs" / "submit.sh"), "jobs/smoke.toml", "--no-eval", *args],
+        env=dict(env, PYTHON=str(BIN / "python"), RAY=str(BIN / "ray")),
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=REPO,
+    )
+    assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-4000:]
+    line = next(x for x in run.stdout.splitlines() if x.startswith("OMNIPQ_SUMMARY "))
+    return json.loads(line.removeprefix("OMNIPQ_SUMMARY "))
+
+
+def test_submitted_smoke_job_succeeds(head, tmp_path):
+    summary = submit(
+        head,
+        "--set",
+        f'run.out_dir="{tmp_path}"',
+        "--set",
+        f'data.train="{tmp_path / "data" / "train"}"',
+        "--set",
+        'data.val=""',
+    )
+    assert summary["steps"] == 6 and summary["gmf_mode"] == "async-actor-pool"
+    assert summary["metrics"]["teacher_identical"]
+    assert summary["metrics"]["totals"]["steps"] == 12
+    assert (Path(summary["checkpoint"]) / "state.pt").is_file()
+    assert (tmp_path / "smoke" / "summary.json").is_file()
+
+
+@pytest.mark.s3
+def test_smoke_job_on_s3(head, tmp_path, s3fs_factory, s3_bucket):
+    from omnipq.data.synth import synthesize_dataset
+
+    local = tmp_path / "train"
+    synthesize_dataset("scannet", 12, 0, str(local))
+    fs = s3fs_factory()
+    for path in sorted(local.iterdir()):
+        fs.put_file(str(path), f"{s3_bucket}/train/{path.name}")
+    fs.pipe_file(f"{s3_bucket}/train/broken.npz", b"not a scan")
+    summary = submit(
+        head,
+        "--set",
+        f'run.out_dir="{tmp_path / "out"}"',
+        "--set",
+        f'data.train="s3://{s3_bucket}/train"',
+        "--set",
+        'data.val=""',
+        "--set",
+        f'ray.storage_path="s3://{s3_bucket}/runs"',
+    )
+    assert summary["steps"] == 6
+    assert summary["num_bad_files"] == 1 and summary["ledger"]["bad_files"][0][0].endswith(
+        "broken.npz"
+    )
+    assert summary["num_labelled_files"] + summary["num_unlabelled_files"] == 13
+    checkpoint = summary["checkpoint"].removeprefix("s3://")
+    assert fs.exists(f"{checkpoint}/state.pt") and checkpoint.startswith(f"{s3_bucket}/runs/smoke/")

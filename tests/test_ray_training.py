@@ -1,0 +1,121 @@
+"""The distributed service end to end on real Ray (loopback): data streaming past the
+object store, a two-node fit with identical teachers, resume, and a killed worker."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from omnipq.job import ensure_synthetic_data, load_job  # noqa: E402
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "jobs" / "smoke.toml"
+
+
+def smoke_config(tmp: Path, name: str, *overrides: str):
+    """jobs/smoke.toml with its data and outputs under ``tmp`` (data generated once)."""
+    config, specs = load_job(
+        str(SMOKE),
+        [
+            f'run.name="{name}"',
+            f'run.out_dir="{tmp / "runs"}"',
+            f'data.train="{tmp / "data" / "train"}"',
+            f'data.val="{tmp / "data" / "val"}"',
+            # Small fractions: two 1-CPU nodes hold 2 workers, 2 GMF actors and data tasks.
+            "ray.cpus_per_data_task=0.1",
+            "ray.cpus_per_gmf_actor=0.1",
+            *overrides,
+        ],
+    )
+    ensure_synthetic_data(config, specs)
+    return config
+
+
+@pytest.fixture(scope="module")
+def two_nodes():
+    from ray.cluster_utils import Cluster
+
+    os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    cluster.add_node(num_cpus=1)
+    ray.init(address=cluster.address, log_to_driver=False)
+    yield cluster
+    ray.shutdown()
+    cluster.shutdown()
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("ray-training")
+
+
+def test_two_node_fit_teacher_identical_and_resume(two_nodes, workdir):
+    from omnipq.distributed.trainer import run_training
+
+    config = smoke_config(workdir, "twonode")
+    summary = run_training(config, evaluate=True)
+    m = summary.metrics
+    assert summary.steps == config.train.num_steps == m["step"]
+    assert summary.gmf_mode == "async-actor-pool"
+    assert len(set(m["worker_nodes"])) == 2  # one Train worker per node
+    assert m["teacher_identical"] and len(set(m["teacher_digests"])) == 1
+    assert m["totals"]["steps"] == 2 * config.train.num_steps  # both ranks, every step
+    assert m["totals"]["labelled_scans"] == 2 * config.train.num_steps * config.train.batch_size
+    assert m["totals"]["pseudo_labels_requested"] >= m["totals"]["gmf"]["completed"]
+    ckpt = Path(summary.checkpoint)
+    assert (ckpt / "state.pt").is_file()
+    history = [json.loads(line) for line in (ckpt / "metrics.jsonl").read_text().splitlines()]
+    assert [row["step"] for row in history] == [3, 6]
+    assert np.isfinite(m["loss"]) and summary.eval["num_scans"] > 0
+
+    # Same name, more steps: resumes at 6 with the checkpoint's student AND teacher.
+    resumed = run_training(
+        replace(config, train=replace(config.train, num_steps=8)), evaluate=False
+    )
+    r = resumed.metrics
+    assert r["restored_from_step"] == 6 and resumed.steps == 8
+    assert r["restored_teacher_digest"] == history[-1]["teacher_digest"]
+    assert r["restored_student_digest"] == history[-1]["student_digest"]
+    assert resumed.ledger.steps_redone == 0
+
+
+def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
+    from omnipq.distributed import trainer
+
+    config = smoke_config(workdir, "killed", "train.num_steps=9", "semi.gmf_async=false")
+    outcome: dict = {}
+    handles: list = []
+    thread = threading.Thread(
+        target=lambda: outcome.update(summary=trainer.run_training(config, False, handles.append))
+    )
+    thread.start()
+    while not handles:
+        time.sleep(0.1)
+    ledger = handles[0]
+    deadline = time.monotonic() + 300
+    while ray.get(ledger.max_step.remote()) < 4 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    step_at_kill = ray.get(ledger.max_step.remote())
+    victim = next(w for w in ray.get(ledger.workers.remote()) if w.rank == 1 and w.attempt == 1)
+    os.kill(victim.pid, signal.SIGKILL)
+    thread.join(timeout=600)
+    summary = outcome["summary"]
+    assert summary.steps == 9 and summary.gmf_mode == "sync-in-process"
+    assert summary.ledger.num_attempts == 2
+    (restored,) = summary.ledger.restored_from_steps
+    assert restored in (3, 6) and restored <= step_at_kill
+    assert summary.ledger.steps_redone >= step_at_kill - restored >= 0
+    assert summary.metrics["restored_from_step"] == restored
+    assert summary.metrics["teacher_identical"]

@@ -1,0 +1,171 @@
+"""The supervised layout loss, term by term, on cases computed by hand."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from omnipq.config import LossConfig
+from omnipq.losses.supervised import (
+    assign_targets,
+    center_loss,
+    layout_loss,
+    normal_loss,
+    score_loss,
+    size_loss,
+)
+from omnipq.model.output import LayoutOutput, QuadPrediction
+
+CONFIG = LossConfig()
+
+
+def wall(cx, cy, cz, nx, ny, w, h):
+    return [cx, cy, cz, nx, ny, 0.0, w, h]
+
+
+def test_assign_targets_radii_mask_and_labelled():
+    proposals = torch.tensor(
+        [[[0.0, 0, 0], [0.2, 0, 0], [0.45, 0, 0], [5.0, 0, 0], [0.0, 0.29, 1.0]]]
+    )
+    walls = torch.tensor(
+        [[wall(0, 0, 0, 1, 0, 2, 3), wall(0.45, 0, 0, 0, 1, 9, 9), wall(0, 0.3, 1.0, 0, 1, 4, 2)]]
+    )
+    mask = torch.tensor([[True, False, True]])  # the wall at x = 0.45 is padding
+    a = assign_targets(proposals, walls, mask, torch.tensor([True]), CONFIG)
+    # Distances to the real centres: 0, 0.2, 0.45 (ignored band), 5, 0.01.
+    torch.testing.assert_close(a.distance[0], torch.tensor([0.0, 0.2, 0.45, 5.0, 0.01]))
+    assert a.positive[0].tolist() == [True, True, False, False, True]
+    assert a.negative[0].tolist() == [False, False, False, True, False]
+    torch.testing.assert_close(a.target[0, 0], walls[0, 0])
+    torch.testing.assert_close(a.target[0, 4], walls[0, 2])
+    unlabelled = assign_targets(proposals, walls, mask, torch.tensor([False]), CONFIG)
+    assert not unlabelled.positive.any() and not unlabelled.negative.any()
+
+
+def test_assign_targets_without_any_wall_makes_everything_negative():
+    proposals = torch.zeros(1, 3, 3)
+    a = assign_targets(
+        proposals,
+        torch.zeros(1, 1, 8),
+        torch.zeros(1, 1, dtype=torch.bool),
+        torch.tensor([True]),
+        CONFIG,
+    )
+    assert a.negative.all() and not a.positive.any()
+
+
+def test_score_loss_by_hand():
+    # Zero logits: CE = log 2 for either class. 2 positives (w 0.6), 1 negative (w 0.4),
+    # one ignored; the reference divides by the count (3), not by the weight sum.
+    logits = torch.zeros(1, 4, 2)
+    positive = torch.tensor([[True, True, False, False]])
+    negative = torch.tensor([[False, False, True, False]])
+    expected = (0.6 * 2 + 0.4) * math.log(2) / 3
+    assert score_loss(logits, positive, negative, (0.4, 0.6)).item() == pytest.approx(
+        expected, rel=1e-5
+    )
+    # A confident correct negative costs ~0, a confident wrong one ~ 0.4 * 10 / count.
+    logits = torch.tensor([[[10.0, 0.0], [0.0, 10.0]]])
+    neg = torch.tensor([[True, True]])
+    pos = torch.tensor([[False, False]])
+    assert score_loss(logits, pos, neg, (0.4, 0.6)).item() == pytest.approx(
+        0.4 * (10 + 2 * math.log1p(math.exp(-10))) / 2, rel=1e-4
+    )
+
+
+def test_center_loss_by_hand():
+    # Quad 0: |dx| = 0.5 -> 0.5 * 0.25 = 0.125; |dy| = 2 -> 2 - 0.5 = 1.5; sum 1.625.
+    # Quad 1: exact. Quad 2: not positive, its error is ignored. Mean over 2 positives.
+    pred = torch.tensor([[[0.5, 2.0, 0.0], [1.0, 1.0, 1.0], [100.0, 0.0, 0.0]]])
+    target = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]]])
+    positive = torch.tensor([[True, True, False]])
+    assert center_loss(pred, target, positive).item() == pytest.approx(1.625 / 2)
+
+
+def test_normal_loss_is_signed_by_hand():
+    pred = torch.tensor([[[1.0, 0, 0], [-1.0, 0, 0], [0.6, 0.8, 0]]])
+    target = torch.tensor([[[0.0, 1, 0], [1.0, 0, 0], [0.6, 0.8, 0]]])
+    positive = torch.ones(1, 3, dtype=torch.bool)
+    # 1 - cos: orthogonal 1, flipped 2 (the sign matters), equal 0.
+    assert normal_loss(pred, target, positive).item() == pytest.approx((1 + 2 + 0) / 3)
+
+
+def test_size_loss_by_hand():
+    pred = torch.tensor([[[2.0, 3.0], [1.0, 1.0]]])
+    target = torch.tensor([[[1.8, 1.0], [0.0, 0.0]]])
+    positive = torch.tensor([[True, False]])
+    # 0.5 * 0.2^2 = 0.02 and 2 - 0.5 = 1.5.
+    assert size_loss(pred, target, positive).item() == pytest.approx(1.52, rel=1e-5)
+
+
+def _head(center, normal, size, logits) -> QuadPrediction:
+    return QuadPrediction(
+        score_logits=torch.tensor(logits, requires_grad=True),
+        center=torch.tensor(center, requires_grad=True),
+        normal=torch.tensor(normal),
+        size=torch.tensor(size, requires_grad=True),
+    )
+
+
+def test_layout_loss_averages_heads_by_hand():
+    walls = torch.tensor([[wall(0, 0, 1, 1, 0, 2, 2)]])
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    proposal_xyz = torch.tensor([[[0.1, 0, 1], [3.0, 0, 1]]])  # one positive, one negative
+    # Head A: perfect geometry, zero logits -> score = (0.6 + 0.4) log 2 / 2.
+    head_a = _head(
+        [[[0.0, 0, 1], [3.0, 0, 1]]],
+        [[[1.0, 0, 0], [1.0, 0, 0]]],
+        [[[2.0, 2], [1.0, 1]]],
+        [[[0.0, 0], [0.0, 0]]],
+    )
+    # Head B: centre off by 0.2 in x (0.02), normal flipped (2), w off by 2 (1.5), same score.
+    head_b = _head(
+        [[[0.2, 0, 1], [3.0, 0, 1]]],
+        [[[-1.0, 0, 0], [1.0, 0, 0]]],
+        [[[4.0, 2], [1.0, 1]]],
+        [[[0.0, 0], [0.0, 0]]],
+    )
+    output = LayoutOutput(heads=(head_a, head_b), seed_xyz=proposal_xyz, proposal_xyz=proposal_xyz)
+    loss = layout_loss(output, walls, mask, torch.tensor([True]), CONFIG)
+    score = math.log(2) / 2
+    assert loss.score.item() == pytest.approx(score, rel=1e-5)
+    assert loss.center.item() == pytest.approx(0.02 / 2, rel=1e-4)
+    assert loss.normal.item() == pytest.approx(1.0, rel=1e-5)
+    assert loss.size.item() == pytest.approx(1.5 / 2, rel=1e-5)
+    expected = ((0.5 * score) + (0.02 + 2 + 1.5 + 0.5 * score)) / 2
+    assert loss.total.item() == pytest.approx(expected, rel=1e-4)
+
+
+def test_unlabelled_scans_contribute_nothing():
+    torch.manual_seed(0)
+    walls = torch.tensor([[wall(0, 0, 1, 1, 0, 2, 2)], [wall(1, 1, 1, 0, 1, 3, 2)]])
+    mask = torch.ones(2, 1, dtype=torch.bool)
+    proposal_xyz = torch.tensor([[[0.1, 0, 1], [3.0, 0, 1]], [[1.0, 1.1, 1], [9.0, 0, 1]]])
+
+    def heads():
+        return (
+            QuadPrediction(
+                score_logits=torch.randn(2, 2, 2, requires_grad=True),
+                center=proposal_xyz.clone().requires_grad_(),
+                normal=torch.tensor([[[1.0, 0, 0]] * 2] * 2),
+                size=torch.rand(2, 2, 2, requires_grad=True),
+            ),
+        )
+
+    hs = heads()
+    out = LayoutOutput(heads=hs, seed_xyz=proposal_xyz, proposal_xyz=proposal_xyz)
+    both = layout_loss(out, walls, mask, torch.tensor([True, False]), CONFIG)
+    only_first = LayoutOutput(
+        heads=tuple(QuadPrediction(*(t[:1] for t in h)) for h in hs),
+        seed_xyz=proposal_xyz[:1],
+        proposal_xyz=proposal_xyz[:1],
+    )
+    alone = layout_loss(only_first, walls[:1], mask[:1], torch.tensor([True]), CONFIG)
+    for a, b in zip(both, alone, strict=True):
+        torch.testing.assert_close(a, b)
+    none = layout_loss(out, walls, mask, torch.tensor([False, False]), CONFIG)
+    assert all(t.item() == 0 for t in none)
+    none.total.backward()  # still a graph, with zero (not NaN) gradients
+    assert torch.equal(hs[0].center.grad, torch.zeros_like(hs[0].center))

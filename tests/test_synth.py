@@ -1,0 +1,244 @@
+"""The synthetic two-domain generator and the renderer.
+
+References are independent float64 numpy / scipy computations on the generated
+points and quads (wall support grids, nearest-wall sides, dense rectangle
+sampling), never snapshots of generator output.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from omnipq.data.scan import MAX_WALLS, validate_scan
+from omnipq.data.synth import (
+    DOMAINS,
+    SHAPES,
+    describe_domains,
+    generate_room,
+    generate_room_with_plan,
+    scan_id_for,
+    scan_rng,
+    synthesize_dataset,
+)
+from omnipq.viz import distance_to_quads, load_scannet_sample, render_scan
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+NUM_SCANS = 12  # per domain for the statistical checks
+
+
+@lru_cache(maxsize=None)
+def _scans(domain: str, seed: int = 1, num: int = NUM_SCANS):
+    return [generate_room_with_plan(domain, scan_rng(seed, i), scan_id_for(domain, seed, i)) for i in range(num)]
+
+
+def _tangent(n: np.ndarray) -> np.ndarray:
+    return np.stack([n[..., 1], -n[..., 0], np.zeros_like(n[..., 0])], axis=-1)
+
+
+def _wall_support(points: np.ndarray, quad: np.ndarray, cell: float = 0.25, tol: float = 0.05) -> float:
+    """Fraction of the wall's cell x cell grid with a point within ``tol`` of the plane."""
+    c, n, w, h = quad[:3], quad[3:6], quad[6], quad[7]
+    rel = points - c
+    d, a, b = rel @ n, rel @ _tangent(n), rel[:, 2]
+    on = (np.abs(d) < tol) & (np.abs(a) < w / 2) & (np.abs(b) < h / 2)
+    na, nb = max(1, int(w / cell)), max(1, int(h / cell))
+    ia = np.clip(((a[on] + w / 2) / w * na).astype(int), 0, na - 1)
+    ib = np.clip(((b[on] + h / 2) / h * nb).astype(int), 0, nb - 1)
+    return len(np.unique(ia * nb + ib)) / (na * nb)
+
+
+def _segment_distances(xy: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 2), (G, 2), (G, 2) -> (N, G), float64 reference (independent of the generator's)."""
+    out = np.empty((len(xy), len(a)))
+    for g in range(len(a)):
+        d = b[g] - a[g]
+        t = np.clip(((xy - a[g]) @ d) / (d @ d), 0, 1)
+        out[:, g] = np.hypot(*(xy - a[g] - t[:, None] * d).T)
+    return out
+
+
+# ------------------------------------------------------------------ determinism
+
+
+def test_same_seed_same_arrays():
+    a = generate_room("arkit", scan_rng(7, 3), "x")
+    b = generate_room("arkit", scan_rng(7, 3), "x")
+    for field in ("points", "normals", "colors", "walls"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    c = generate_room("arkit", scan_rng(7, 4), "x")
+    assert c.points.shape != a.points.shape or not np.array_equal(c.points, a.points)
+
+
+def test_scan_independent_of_num_scans(tmp_path):
+    from omnipq.data.store import read_scan
+
+    few = synthesize_dataset("scannet", 2, 5, str(tmp_path / "few"), progress=False)
+    many = synthesize_dataset("scannet", 3, 5, str(tmp_path / "many"), progress=False)
+    assert [Path(p).name for p in few] == [f"synth-scannet-5-{i:05d}.npz" for i in range(2)]
+    assert len(many) == 3
+    for p, q in zip(few, many[:2]):
+        s, t = read_scan(p), read_scan(q)
+        assert s.scan_id == t.scan_id and s.domain == "synthetic-scannet"
+        np.testing.assert_array_equal(s.points, t.points)
+        np.testing.assert_array_equal(s.walls, t.walls)
+        np.testing.assert_array_equal(s.normals, t.normals)
+
+
+# ------------------------------------------------------------------ labels
+
+
+@pytest.mark.parametrize("domain", list(DOMAINS))
+def test_labels_valid(domain):
+    for scan, _ in _scans(domain):
+        validate_scan(scan)
+        assert scan.domain == f"synthetic-{domain}"
+        assert scan.scan_id.startswith(f"synth-{domain}-1-")
+        assert 4 <= len(scan.walls) <= MAX_WALLS
+        walls = scan.walls.astype(np.float64)
+        np.testing.assert_allclose(np.linalg.norm(walls[:, 3:6], axis=1), 1.0, atol=1e-5)
+        assert np.abs(walls[:, 5]).max() < 1e-6
+        assert (walls[:, 6] > 0.2).all() and (walls[:, 7] >= 2.2 - 1e-4).all() and (walls[:, 7] <= 3.5 + 1e-4).all()
+        np.testing.assert_allclose(np.linalg.norm(scan.normals.astype(np.float64), axis=1), 1.0, atol=1e-4)
+        assert scan.colors is not None and scan.colors.dtype == np.uint8
+
+
+@pytest.mark.parametrize("domain", list(DOMAINS))
+def test_walls_supported_by_points(domain):
+    """Most of every wall's area carries points; openings/occlusion/holes remove only part."""
+    supports, widths = [], []
+    for scan, _ in _scans(domain):
+        pts = scan.points.astype(np.float64)
+        for q in scan.walls.astype(np.float64):
+            supports.append(_wall_support(pts, q))
+            widths.append(q[6])
+    supports, widths = np.array(supports), np.array(widths)
+    long = supports[widths >= 1.0]
+    assert (long >= 0.1).all(), f"a wall >= 1 m is almost empty: {long.min():.2f}"
+    assert np.median(supports) > 0.6
+
+
+@pytest.mark.parametrize("domain", list(DOMAINS))
+def test_gt_normals_point_into_room(domain):
+    """Floor points lie on the positive side of their nearest wall; point normals agree near walls."""
+    positive, total, agree = 0, 0, []
+    for scan, plan in _scans(domain):
+        q = scan.walls.astype(np.float64)
+        pts = scan.points.astype(np.float64)
+        # Just off each wall's centre along its normal is free room space, just behind it is not.
+        mid = q[:, :2]
+        assert plan.free_space(mid + 0.03 * q[:, 3:5]).all()
+        assert not plan.free_space(mid - 0.03 * q[:, 3:5]).any()
+        floor = pts[np.abs(pts[:, 2] - plan.floor_z) < 0.03, :2]
+        t = _tangent(q[:, 3:6])[:, :2]
+        dist = _segment_distances(floor, q[:, :2] - q[:, 6:7] / 2 * t, q[:, :2] + q[:, 6:7] / 2 * t)
+        k = dist.argmin(1)
+        side = ((floor - q[k, :2]) * q[k, 3:5]).sum(1)
+        near = (dist.min(1) < 0.5) & (np.abs(side) > 0.03)
+        positive += int((side[near] > 0).sum())
+        total += int(near.sum())
+        normals = scan.normals.astype(np.float64)
+        for g in range(len(q)):
+            rel = pts - q[g, :3]
+            on = (np.abs(rel @ q[g, 3:6]) < 0.01) & (np.abs(rel @ _tangent(q[g, 3:6])) < q[g, 6] / 2 - 0.1)
+            on &= np.abs(rel[:, 2]) < q[g, 7] / 2 - 0.1
+            if on.sum() >= 30:
+                agree.append(np.median(normals[on] @ q[g, 3:6]))
+    assert positive / total > 0.95
+    assert np.min(agree) > 0.8, "point normals on a wall disagree with its GT normal"
+
+
+# ------------------------------------------------------------------ domains and shapes
+
+
+def _axis_aligned_length_share(walls: np.ndarray) -> float:
+    n = walls[:, 3:5].astype(np.float64)
+    aligned = np.abs(n).max(1) > 1 - 1e-4
+    return float(walls[aligned, 6].sum() / walls[:, 6].sum())
+
+
+def test_domains_differ_in_documented_statistics():
+    scannet = [s for s, _ in _scans("scannet")]
+    arkit = [s for s, _ in _scans("arkit")]
+    # Point count: ScanNet scans are cut to exactly 50k; ARKit varies within 30-80k.
+    assert all(s.num_points == 50_000 for s in scannet)
+    counts = np.array([s.num_points for s in arkit])
+    assert counts.min() >= 30_000 and counts.max() <= 80_000 and counts.std() > 3_000
+    # Yaw: ScanNet rooms are axis-aligned, ARKit rooms are not.
+    assert min(_axis_aligned_length_share(s.walls) for s in scannet) >= 0.5
+    assert np.mean([_axis_aligned_length_share(s.walls) < 0.5 for s in arkit]) >= 0.8
+    # Coverage: ARKit walls are less completely scanned.
+    def mean_support(scans):
+        return np.mean([_wall_support(s.points.astype(np.float64), q) for s in scans for q in s.walls.astype(np.float64)])
+
+    assert mean_support(arkit) < mean_support(scannet) - 0.03
+    # Noise: spread of wall points around their plane is larger in ARKit.
+    def plane_spread(scans):
+        out = []
+        for s in scans:
+            q = s.walls[np.argmax(s.walls[:, 6])].astype(np.float64)
+            d = (s.points.astype(np.float64) - q[:3]) @ q[3:6]
+            out.append(np.median(np.abs(d[np.abs(d) < 0.06])))
+        return np.median(out)
+
+    assert plane_spread(arkit) > plane_spread(scannet)
+    table = describe_domains()
+    assert "`scannet`" in table and "`arkit`" in table and "points per scan" in table
+
+
+@pytest.mark.parametrize("domain", list(DOMAINS))
+def test_shapes_present_across_seeds(domain):
+    plans = [generate_room_with_plan(domain, scan_rng(11, i), "x") for i in range(40)]
+    assert {p.shape for _, p in plans} >= set(SHAPES) - {"T", "U"}
+    non_right = interior = 0
+    for scan, _ in plans:
+        q = scan.walls.astype(np.float64)
+        cos = np.abs(q[:, None, 3:5] @ q[:, 3:5].T[None]).reshape(len(q), len(q))
+        non_right += bool(((cos > 0.05) & (cos < 0.95)).any())
+        # A two-sided interior wall: two opposite normals whose planes are < 0.2 m apart and overlap.
+        for i in range(len(q)):
+            for j in range(len(q)):
+                if q[i, 3:5] @ q[j, 3:5] < -0.999:
+                    gap = abs((q[j, :2] - q[i, :2]) @ q[i, 3:5])
+                    along = abs((q[j, :2] - q[i, :2]) @ _tangent(q[i, 3:6])[:2])
+                    interior += gap < 0.2 and along < 0.1
+    assert non_right >= 4
+    assert interior >= 2 * 2  # two ordered pairs per partition, at least two partitions
+
+
+# ------------------------------------------------------------------ renderer
+
+
+def test_distance_to_quads_matches_dense_sampling():
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(3, 2))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    quads = np.column_stack([rng.uniform(-2, 2, (3, 3)), n, np.zeros(3), rng.uniform(0.5, 3, (3, 2))])
+    dense = []
+    for q in quads:
+        a, b = np.meshgrid(np.linspace(-q[6] / 2, q[6] / 2, 300), np.linspace(-q[7] / 2, q[7] / 2, 300))
+        dense.append(q[:3] + a.reshape(-1, 1) * _tangent(q[3:6]) + b.reshape(-1, 1) * np.array([0, 0, 1.0]))
+    tree = cKDTree(np.concatenate(dense))
+    pts = rng.uniform(-3, 3, (500, 3))
+    ref, _ = tree.query(pts)
+    np.testing.assert_allclose(distance_to_quads(pts, quads), ref, atol=0.012)
+
+
+def test_render_synthetic_and_real(tmp_path):
+    import matplotlib.image as mpimg
+
+    scan, _ = _scans("scannet")[0]
+    pred = np.column_stack([scan.walls[:3], np.full(3, 0.9)])
+    out = render_scan(scan, tmp_path / "s.png", predicted=pred, title="t")
+    image = mpimg.imread(out)
+    assert image.ndim == 3 and image.shape[0] > 300 and image.std() > 0.01
+    vert = DATA / "scannet_sample" / "scene0000_00_vert.npy"
+    if not vert.exists():
+        pytest.skip("real ScanNet sample not present")
+    real, mask = load_scannet_sample(vert)
+    assert 0.05 < mask.mean() < 0.5
+    assert mpimg.imread(render_scan(real, tmp_path / "r.png", wall_point_mask=mask)).shape[0] > 300

@@ -1,0 +1,295 @@
+"""The shared train step on a tiny model: every method, the EMA, the QMT and GMF terms."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from omnipq.config import (
+    AugmentConfig,
+    DataConfig,
+    JobConfig,
+    ModelConfig,
+    OptimConfig,
+    SemiConfig,
+    SetAbstractionConfig,
+    TrainConfig,
+)
+from omnipq.data.batch import collate_scans
+from omnipq.data.scan import Scan, validate_scan
+from omnipq.geometry.quads import quads_from_segment
+from omnipq.semi.ema import ema_momentum
+from omnipq.semi.qmt import sigmoid_rampup
+from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank, RefinedQuad
+from omnipq.training.data import StepInputStream
+from omnipq.training.records import StepInputs
+from omnipq.training.state import build_train_state, step_generator
+from omnipq.training.step import pseudo_label_loss, train_step
+
+METHODS = ("supervised", "qmt", "gmf", "qmt_gmf")
+NO_AUGMENT = AugmentConfig(flip=False, rotate=False, scale=False)
+
+
+def tiny_config(
+    method: str = "qmt", dropout: float = 0.1, augment: AugmentConfig | None = None
+) -> JobConfig:
+    model = ModelConfig(
+        preset="small",
+        num_points=512,
+        set_abstraction=(
+            SetAbstractionConfig(128, 0.4, 8, (16, 16, 32)),
+            SetAbstractionConfig(64, 0.8, 8, (32, 32, 32)),
+            SetAbstractionConfig(32, 1.2, 8, (32, 32, 32)),
+            SetAbstractionConfig(16, 1.6, 8, (32, 32, 32)),
+        ),
+        fp_channels=32,
+        num_proposals=16,
+        d_model=32,
+        num_layers=1,
+        num_heads=2,
+        ffn_dim=64,
+        dropout=dropout,
+    )
+    return JobConfig(
+        model=model,
+        data=DataConfig(augment=augment or AugmentConfig()),
+        optim=OptimConfig(lr=2e-3, decoder_lr=1e-3),
+        semi=SemiConfig(method=method, gmf_min_points=20, qmt_rampup_steps=10),
+        train=TrainConfig(num_steps=20, batch_size=2),
+    )
+
+
+def box_room(
+    rng: np.random.Generator, scan_id: str, labelled: bool = True, num_points: int = 1024
+) -> Scan:
+    """A rectangular room: points on 4 walls, floor and ceiling, with inward normals."""
+    sx, sy = rng.uniform(3.0, 6.0, size=2)
+    height = float(rng.uniform(2.4, 3.0))
+    corners = np.array([[-sx / 2, -sy / 2], [sx / 2, -sy / 2], [sx / 2, sy / 2], [-sx / 2, sy / 2]])
+    walls = np.stack(
+        [quads_from_segment(corners[i], corners[(i + 1) % 4], 0.0, height) for i in range(4)]
+    )
+    points, normals = [], []
+    per_surface = num_points // 6
+    for wall, i in zip(walls, range(4), strict=True):
+        u = rng.uniform(0, 1, (per_surface, 1))
+        xy = corners[i] + u * (corners[(i + 1) % 4] - corners[i])
+        z = rng.uniform(0, height, (per_surface, 1))
+        points.append(np.hstack([xy, z]))
+        normals.append(np.repeat(wall[None, 3:6], per_surface, axis=0))
+    rest = num_points - 4 * per_surface
+    for z, nz, count in ((0.0, 1.0, rest // 2), (height, -1.0, rest - rest // 2)):
+        xy = rng.uniform(-1, 1, (count, 2)) * [sx / 2, sy / 2]
+        points.append(np.hstack([xy, np.full((count, 1), z)]))
+        normals.append(np.tile([0.0, 0.0, nz], (count, 1)))
+    points = np.concatenate(points) + rng.normal(0, 0.005, (num_points, 3))
+    return validate_scan(
+        Scan(
+            scan_id=scan_id,
+            points=points.astype(np.float32),
+            normals=np.concatenate(normals).astype(np.float32),
+            walls=walls.astype(np.float32) if labelled else None,
+            domain="test-box",
+        )
+    )
+
+
+def rooms(
+    num_labelled: int = 2, num_unlabelled: int = 2, seed: int = 0
+) -> tuple[list[Scan], list[Scan]]:
+    rng = np.random.default_rng(seed)
+    labelled = [box_room(rng, f"lab{i}") for i in range(num_labelled)]
+    unlabelled = [box_room(rng, f"unl{i}", labelled=False) for i in range(num_unlabelled)]
+    return labelled, unlabelled
+
+
+def stream_for(config: JobConfig, labelled, unlabelled) -> StepInputStream:
+    teacher = config.semi.method != "supervised"
+    return StepInputStream(
+        labelled,
+        unlabelled,
+        num_points=config.model.num_points,
+        batch_size=config.train.batch_size,
+        num_unlabelled=config.train.batch_size if teacher else 0,
+        with_teacher_view=teacher,
+        seed=config.train.seed,
+        prefetch=False,
+    )
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_runs_with_finite_metrics(method):
+    torch.manual_seed(0)
+    config = tiny_config(method)
+    state = build_train_state(config, "cpu")
+    stream = stream_for(config, *rooms())
+    refiner, bank = InProcessRefiner(config.semi, seed=0), PseudoLabelBank()
+    before = [p.detach().clone() for p in state.student.parameters()]
+    for step in range(2):
+        metrics = train_step(state, next(stream), config, refiner, bank, step_generator(0, step))
+        assert metrics.step == step
+        for name, value in metrics.as_dict().items():
+            assert math.isfinite(value), (name, value)
+    assert state.step == 2
+    assert metrics.num_labelled == 2
+    assert metrics.num_unlabelled == (0 if method == "supervised" else 2)
+    assert metrics.loss > 0 and metrics.lr > 0
+    changed = any(
+        not torch.equal(a, p) for a, p in zip(before, state.student.parameters(), strict=True)
+    )
+    assert changed
+    if method in ("gmf", "qmt_gmf"):
+        # an untrained teacher has quads above 0.1 in every scene; sync mode misses nothing
+        assert metrics.pseudo_labels_requested == 2
+        assert metrics.pseudo_labels_missed == 0
+        assert 0 <= metrics.pseudo_labels_accepted <= 2
+        if len(bank):
+            assert metrics.gmf > 0
+    else:
+        assert metrics.pseudo_labels_requested == 0 and metrics.gmf == 0
+    if method in ("qmt", "qmt_gmf"):
+        assert metrics.qmt > 0
+        assert metrics.qmt_weight == pytest.approx(config.semi.qmt_weight * sigmoid_rampup(1, 10))
+    else:
+        assert metrics.qmt == 0
+
+
+def test_teacher_follows_the_ema_of_the_student():
+    torch.manual_seed(1)
+    config = tiny_config("qmt")
+    state = build_train_state(config, "cpu")
+    stream = stream_for(config, *rooms())
+    train_step(state, next(stream), config, None, None, step_generator(0, 0))
+    # momentum 0 at step 0: the teacher is a copy of the student
+    for t, s in zip(state.teacher.parameters(), state.student.parameters(), strict=True):
+        torch.testing.assert_close(t, s, rtol=0, atol=0)
+    teacher_before = [p.detach().clone().double() for p in state.teacher.parameters()]
+    metrics = train_step(state, next(stream), config, None, None, step_generator(0, 1))
+    momentum = ema_momentum(1, config.semi.ema_max_momentum)
+    assert metrics.ema_momentum == momentum == 0.5
+    for t, before, s in zip(
+        state.teacher.parameters(), teacher_before, state.student.parameters(), strict=True
+    ):
+        expected = momentum * before + (1 - momentum) * s.detach().double()
+        torch.testing.assert_close(t.double(), expected, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("plain", [False, True])
+def test_consistency_is_zero_for_identical_teacher_and_view(plain):
+    torch.manual_seed(2)
+    config = tiny_config("qmt", dropout=0.0, augment=NO_AUGMENT)
+    config = replace(config, semi=replace(config.semi, qmt_plain=plain))
+    state = build_train_state(config, "cpu")  # the teacher starts as a copy of the student
+    inputs = stream_for(config, *rooms()).batch_at(0)
+    same = StepInputs(student_view=inputs.student_view, teacher_view=inputs.student_view)
+    metrics = train_step(state, same, config, None, None, step_generator(0, 0))
+    assert metrics.qmt == pytest.approx(0.0, abs=1e-5)
+    assert metrics.teacher_student_distance == pytest.approx(0.0, abs=1e-5)
+    # and it is not zero when the teacher sees another sample of the same scans
+    torch.manual_seed(2)
+    state = build_train_state(config, "cpu")
+    metrics = train_step(state, inputs, config, None, None, step_generator(0, 0))
+    assert metrics.qmt > 1e-3
+
+
+def test_pseudo_label_loss_matches_a_float64_reference():
+    from omnipq.geometry.transforms import SceneTransform
+
+    from omnipq.model.output import QuadPrediction
+
+    rng = np.random.default_rng(4)
+    num_quads = 6
+    center = rng.normal(size=(2, num_quads, 3))
+    normal = rng.normal(size=(2, num_quads, 3))
+    normal[..., 2] = 0
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    size = rng.uniform(1, 3, size=(2, num_quads, 2))
+    student = QuadPrediction(
+        torch.zeros(2, num_quads, 2),
+        *(torch.tensor(a, dtype=torch.float32) for a in (center, normal, size)),
+    )
+    refined = np.array([0.3, -0.2, 1.0, 0.0, 1.0, 0.0, 2.0, 2.5], np.float32)
+    bank = PseudoLabelBank()
+    bank.update([RefinedQuad("a", 0, refined, 100, 0.0), RefinedQuad("b", 0, refined, 100, 0.0)])
+    identity = SceneTransform(flip_x=False, flip_y=False, angle=0.0, scale=1.0)
+    # scene 1 ("b") is masked out (labelled): only scene 0 counts
+    loss, count = pseudo_label_loss(student, ("a", "b"), [identity, identity], bank, [True, False])
+    assert count == 1
+    j = np.argmin(np.linalg.norm(center[0] - refined[:3], axis=-1))  # Eq. (2)
+    expected = (
+        np.linalg.norm(center[0, j] - refined[:3])
+        + abs(1 - normal[0, j] @ refined[3:6])
+        + np.sum((size[0, j] - refined[6:8]) ** 2)
+    )  # Eq. (1)
+    assert float(loss) == pytest.approx(expected, rel=1e-5)
+    empty, none = pseudo_label_loss(student, ("x", "y"), [identity, identity], bank, [True, True])
+    assert none == 0 and float(empty) == 0.0
+
+
+def test_gmf_without_normals_is_a_clear_error():
+    config = tiny_config("gmf")
+    state = build_train_state(config, "cpu")
+    inputs = stream_for(config, *rooms()).batch_at(0)
+    bare = replace(inputs.teacher_view, normals=None)
+    with pytest.raises(ValueError, match="normals"):
+        train_step(
+            state,
+            replace(inputs, teacher_view=bare),
+            config,
+            InProcessRefiner(config.semi),
+            PseudoLabelBank(),
+            step_generator(0, 0),
+        )
+
+
+def test_ddp_wrapped_student(tmp_path):
+    dist = pytest.importorskip("torch.distributed")
+    if not dist.is_available():
+        pytest.skip("torch.distributed is not available")
+    from torch.nn.parallel import DistributedDataParallel
+
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1)
+    try:
+        torch.manual_seed(3)
+        config = tiny_config("qmt")
+        plain = build_train_state(config, "cpu")
+        torch.manual_seed(3)
+        wrapped = build_train_state(config, "cpu")
+        wrapped.student = DistributedDataParallel(wrapped.student)
+        inputs = stream_for(config, *rooms()).batch_at(0)
+        torch.manual_seed(5)
+        a = train_step(plain, inputs, config, None, None, step_generator(0, 0))
+        torch.manual_seed(5)
+        b = train_step(wrapped, inputs, config, None, None, step_generator(0, 0))
+        assert a.loss == pytest.approx(b.loss, rel=1e-6)
+        for t, s in zip(
+            wrapped.teacher.parameters(), wrapped.student.module.parameters(), strict=True
+        ):
+            torch.testing.assert_close(t, s)  # EMA at step 0 copied the unwrapped student
+        for p, q in zip(
+            plain.student.parameters(), wrapped.student.module.parameters(), strict=True
+        ):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    finally:
+        dist.destroy_process_group()
+
+
+def test_collated_unlabelled_scans_have_no_walls():
+    labelled, unlabelled = rooms()
+    config = tiny_config("qmt")
+    inputs = stream_for(config, labelled, unlabelled).batch_at(3)
+    batch = inputs.student_view
+    assert batch.labelled.tolist() == [True, True, False, False]
+    assert not batch.wall_mask[2:].any()
+    assert batch.points.shape == (4, 512, 3)
+    assert inputs.teacher_view.scan_ids == batch.scan_ids
+    assert not torch.equal(inputs.teacher_view.points, batch.points)  # another FPS seed
+    # the same step gives the same batch (resume relies on it)
+    again = stream_for(config, labelled, unlabelled).batch_at(3)
+    assert torch.equal(again.student_view.points, batch.points)
+    single = collate_scans([labelled[0]])
+    assert single.labelled.tolist() == [True]
