@@ -204,7 +204,8 @@ def main() -> None:
         f"- command: `.venv/bin/python {command}`",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         f"- machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, python {sys.version.split()[0]}, torch {torch.__version__}",
+        f"{os.cpu_count()} CPUs, python {sys.version.split()[0]}, torch {torch.__version__}, "
+        f"load average at start {os.getloadavg()[0]:.1f}",
         "- torch.set_num_threads(1); numpy/scipy single-threaded loop; "
         f"{NUM_CANDIDATES} candidate values per quad, max_iter {MAX_ITER}, tol {TOL} per value; "
         f"every time = best of {repeats}",

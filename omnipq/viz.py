@@ -32,7 +32,7 @@ _OTHER_POINT_COLOR = np.array([0.55, 0.55, 0.55])
 
 
 def distance_to_quads(points: np.ndarray, quads: np.ndarray, chunk: int = 8192) -> np.ndarray:
-    """(N, 3) points, (G, 8) quads -> (N,) distance from each point to the nearest quad rectangle."""
+    """(N, 3) points, (G, 8) quads -> (N,) distance to the nearest quad rectangle."""
     if len(quads) == 0:
         return np.full(len(points), np.inf)
     q = quads.astype(np.float64)
@@ -49,7 +49,9 @@ def distance_to_quads(points: np.ndarray, quads: np.ndarray, chunk: int = 8192) 
     return out
 
 
-def wall_point_mask_from_quads(points: np.ndarray, quads: np.ndarray, max_distance: float = WALL_DISTANCE) -> np.ndarray:
+def wall_point_mask_from_quads(
+    points: np.ndarray, quads: np.ndarray, max_distance: float = WALL_DISTANCE
+) -> np.ndarray:
     """(N, 3), (G, 8) -> (N,) bool: the point lies within ``max_distance`` of some quad."""
     return distance_to_quads(points, quads) <= max_distance
 
@@ -57,7 +59,9 @@ def wall_point_mask_from_quads(points: np.ndarray, quads: np.ndarray, max_distan
 def _as_quads(predicted: np.ndarray | None) -> np.ndarray:
     if predicted is None:
         return np.zeros((0, 9))
-    predicted = np.asarray(predicted, np.float64).reshape(-1, predicted.shape[-1] if np.ndim(predicted) else 9)
+    predicted = np.asarray(predicted, np.float64).reshape(
+        -1, predicted.shape[-1] if np.ndim(predicted) else 9
+    )
     if predicted.shape[-1] not in (8, 9):
         raise ValueError(f"predicted quads must be (P, 8) or (P, 9), got {predicted.shape}")
     return predicted
@@ -69,7 +73,16 @@ def _draw_quads_top(ax, quads: np.ndarray, color: str, style: str, arrow: float)
         t = quad_tangent(n)
         a, b = c - w / 2 * t, c + w / 2 * t
         ax.plot([a[0], b[0]], [a[1], b[1]], style, color=color, lw=2.0)
-        ax.arrow(c[0], c[1], arrow * n[0], arrow * n[1], color=color, width=0.01, head_width=0.09, length_includes_head=True)
+        ax.arrow(
+            c[0],
+            c[1],
+            arrow * n[0],
+            arrow * n[1],
+            color=color,
+            width=0.01,
+            head_width=0.09,
+            length_includes_head=True,
+        )
 
 
 def _draw_quads_3d(ax, quads: np.ndarray, color: str, style: str, arrow: float) -> None:
@@ -93,7 +106,8 @@ def render_scan(
 
     Args:
         predicted: (P, 9) ``[c, n, w, h, score]`` or (P, 8) quads to overlay, or None.
-        wall_point_mask: (N,) bool wall points; default: points near the GT walls (none if unlabelled).
+        wall_point_mask: (N,) bool wall points; default: points near the GT walls
+            (none if unlabelled).
     Returns:
         the path written.
     """
@@ -104,7 +118,9 @@ def render_scan(
         wall_point_mask = wall_point_mask_from_quads(points, gt)
     wall_point_mask = np.asarray(wall_point_mask, bool)
     if wall_point_mask.shape != (len(points),):
-        raise ValueError(f"wall_point_mask has shape {wall_point_mask.shape}, expected ({len(points)},)")
+        raise ValueError(
+            f"wall_point_mask has shape {wall_point_mask.shape}, expected ({len(points)},)"
+        )
     colors = np.where(wall_point_mask[:, None], _WALL_POINT_COLOR, _OTHER_POINT_COLOR)
     extent = float(np.ptp(points[:, :2], axis=0).max()) if len(points) else 1.0
     arrow = 0.06 * extent
@@ -113,7 +129,9 @@ def render_scan(
     top = fig.add_subplot(1, 2, 1)
     # Draw walls last so they stay visible over the clutter.
     order = np.argsort(wall_point_mask, kind="stable")
-    top.scatter(points[order, 0], points[order, 1], s=0.6, c=colors[order], linewidths=0, rasterized=True)
+    top.scatter(
+        points[order, 0], points[order, 1], s=0.6, c=colors[order], linewidths=0, rasterized=True
+    )
     _draw_quads_top(top, gt, _GT_COLOR, "-", arrow)
     _draw_quads_top(top, pred, _PRED_COLOR, "--", arrow * 0.8)
     top.set_aspect("equal")
@@ -126,7 +144,15 @@ def render_scan(
     view = fig.add_subplot(1, 2, 2, projection="3d")
     shade = colors[pick] if scan.colors is None else scan.colors[pick] / 255.0
     shade = np.where(wall_point_mask[pick, None], 0.5 * shade + 0.5 * _WALL_POINT_COLOR, shade)
-    view.scatter(points[pick, 0], points[pick, 1], points[pick, 2], s=0.8, c=shade, linewidths=0, depthshade=False)
+    view.scatter(
+        points[pick, 0],
+        points[pick, 1],
+        points[pick, 2],
+        s=0.8,
+        c=shade,
+        linewidths=0,
+        depthshade=False,
+    )
     _draw_quads_3d(view, gt, _GT_COLOR, "-", arrow)
     _draw_quads_3d(view, pred, _PRED_COLOR, "--", arrow * 0.8)
     lo, hi = np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)
@@ -139,7 +165,8 @@ def render_scan(
 
     num_wall = int(wall_point_mask.sum())
     caption = (
-        f"{scan.scan_id} [{scan.domain}]  {len(points):,} points, {100 * num_wall / max(len(points), 1):.0f}% wall"
+        f"{scan.scan_id} [{scan.domain}]  {len(points):,} points, "
+        f"{100 * num_wall / max(len(points), 1):.0f}% wall"
         f"  |  GT walls {len(gt)} (green)  predicted {len(pred)} (blue)"
     )
     fig.suptitle(f"{title}\n{caption}" if title else caption)
@@ -152,7 +179,7 @@ def render_scan(
 
 
 def load_scannet_sample(vert_npy: str | Path) -> tuple[Scan, np.ndarray]:
-    """A real preprocessed ScanNet scan (``<scan>_vert.npy`` + ``_sem_label.npy``) and its (N,) wall mask."""
+    """A preprocessed ScanNet scan (`<scan>_vert.npy` + `_sem_label.npy`) and its (N,) wall mask."""
     vert_npy = Path(vert_npy)
     vert = np.load(vert_npy)
     labels = np.load(vert_npy.with_name(vert_npy.name.replace("_vert.npy", "_sem_label.npy")))
@@ -167,7 +194,7 @@ def load_scannet_sample(vert_npy: str | Path) -> tuple[Scan, np.ndarray]:
 
 
 def _read_predictions(path: str) -> np.ndarray:
-    """A JSON file of quads: a list of rows, ``{"quads": rows}`` or ``{scan_id: rows}`` with one scan."""
+    """JSON quads: a list of rows, ``{"quads": rows}`` or ``{scan_id: rows}`` (one scan)."""
     with open(path) as f:
         data = json.load(f)
     if isinstance(data, dict):
@@ -182,7 +209,9 @@ def _predict_with_checkpoint(checkpoint: str, scan: Scan) -> np.ndarray:
         from omnipq.training.checkpoint import load_model_for_inference
         from omnipq.training.predict import predict_scan
     except ImportError as error:  # the model stack is optional for rendering
-        raise SystemExit(f"--checkpoint needs the model code, which failed to import: {error}") from None
+        raise SystemExit(
+            f"--checkpoint needs the model code, which failed to import: {error}"
+        ) from None
     model, config = load_model_for_inference(checkpoint)
     return predict_scan(model, scan, config.model, config.eval)
 

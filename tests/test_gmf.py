@@ -3,6 +3,8 @@ and the pseudo-label refiner interface."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -403,3 +405,64 @@ def test_refiner_protocol_and_bank():
     assert bank.lookup("scan_a") is newer
     assert bank.lookup("scan_a", min_teacher_step=25) is None
     assert len(bank) == 1 and "scan_a" in bank
+
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+REAL_SCAN = SHARED_DATA / "scannet_sample" / "scene0000_00"
+
+
+def _plane_quad(wall_points: np.ndarray) -> np.ndarray:
+    """Least-squares wall quad of one labelled wall instance (numpy SVD, float64)."""
+    center = wall_points.mean(0)
+    normal = np.linalg.svd(wall_points - center, full_matrices=False)[2][2].copy()
+    normal[2] = 0.0
+    normal /= np.linalg.norm(normal)
+    tangent = np.array([normal[1], -normal[0], 0.0])
+    width = np.ptp((wall_points - center) @ tangent)
+    return np.concatenate([center, normal, [width, np.ptp(wall_points[:, 2])]])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not REAL_SCAN.with_name("scene0000_00_vert.npy").exists(), reason="no data")
+def test_refinement_on_real_scannet_walls():
+    """Perturbed quads of the four largest human-labelled walls of a real scan (open3d
+    normals) come back closer to the labelled wall points' plane."""
+    o3d = pytest.importorskip("open3d")
+    folder = REAL_SCAN.parent
+    points = np.load(folder / "scene0000_00_vert.npy")[:, :3].astype(np.float64)
+    semantic = np.load(folder / "scene0000_00_sem_label.npy")
+    instance = np.load(folder / "scene0000_00_ins_label.npy")
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
+    normals = np.asarray(cloud.normals)
+    ids, counts = np.unique(instance[semantic == 1], return_counts=True)  # NYU40 wall = 1
+    yaw = np.radians(5.0)
+    rotation = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    config = SemiConfig(gmf_num_candidates=5000)
+    plane_errors = []
+    for wall_id in ids[np.argsort(-counts)][:4]:
+        wall = points[(instance == wall_id) & (semantic == 1)]
+        truth = _plane_quad(wall)
+        perturbed = truth.copy()
+        perturbed[3:6] = rotation @ truth[3:6]
+        perturbed[:3] += 0.1 * truth[3:6] + np.array([0.0, 0.0, 0.1])
+        perturbed[6:] *= np.array([0.8, 1.15])
+        result = refine_quads(
+            torch.tensor(points[None], dtype=torch.float32),
+            torch.tensor(normals[None], dtype=torch.float32),
+            None,
+            torch.tensor(perturbed[None], dtype=torch.float32),
+            config,
+            torch.Generator().manual_seed(0),
+        )
+        assert result.valid.item()
+        refined = result.quads[0].double().numpy()
+
+        before = np.median(np.abs((wall - perturbed[:3]) @ perturbed[3:6]))
+        after = np.median(np.abs((wall - refined[:3]) @ refined[3:6]))
+        plane_errors.append((before, after))
+        angle = _angle_deg(refined[3:6], truth[3:6])
+        assert angle < 0.5 * _angle_deg(perturbed[3:6], truth[3:6]), (wall_id, angle)
+    # Furniture against a wall can pull one centre off the plane; on average the plane improves.
+    before, after = np.mean(plane_errors, axis=0)
+    assert after < 0.8 * before, plane_errors

@@ -15,7 +15,9 @@ from omnipq.model.pq_transformer import (
     build_model,
     count_parameters,
     horizontal_unit_normal,
+    plan_sampling,
     run_model_info,
+    stack_plans,
 )
 
 
@@ -187,3 +189,84 @@ def test_count_parameters_and_model_info(capsys):
     for name in ("small", "paper"):
         config = ModelConfig(**model_preset(name))
         assert f"{count_parameters(build_model(config)):,}" in printed
+
+
+def test_per_scan_plans_stack_to_the_batch_plan_and_change_nothing():
+    config = tiny_config()
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    points = room_points(3, config.num_points, seed=4)
+    start = torch.tensor([0, 7, 99])
+    batch_plan = model.plan_sampling(points, start)
+    stacked = stack_plans(
+        [plan_sampling(points[i : i + 1], config, start[i : i + 1]) for i in range(3)]
+    )
+    for a, b in zip(batch_plan, stacked, strict=True):
+        for x, y in zip(
+            a if isinstance(a, tuple) else (a,), b if isinstance(b, tuple) else (b,), strict=True
+        ):
+            assert torch.equal(x, y)
+    assert torch.all(batch_plan.center_idx[0][:, 0] == start)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            model(points, stacked).final.center, model(points, batch_plan).final.center
+        )
+        torch.testing.assert_close(
+            model(points[:1]).final.center, model(points[:1], stacked_first(stacked)).final.center
+        )
+
+
+def stacked_first(plan: SamplingPlan) -> SamplingPlan:
+    return SamplingPlan(
+        tuple(c[:1] for c in plan.center_idx),
+        tuple(g[:1] for g in plan.group_idx),
+        plan.proposal_idx[:1],
+    )
+
+
+def box_room(num_points: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points on the 6 faces of a 5 x 4 x 2.7 m room, and its 4 walls (N, 3), (4, 8)."""
+    generator = torch.Generator().manual_seed(seed)
+    size = torch.tensor([5.0, 4.0, 2.7])
+    points = torch.rand(num_points, 3, generator=generator) * size
+    face = torch.randint(0, 6, (num_points,), generator=generator)
+    axis, side = face // 2, (face % 2).float()
+    points[torch.arange(num_points), axis] = side * size[axis]
+    walls = torch.tensor(
+        [
+            [0.0, 2.0, 1.35, 1, 0, 0, 4.0, 2.7],
+            [5.0, 2.0, 1.35, -1, 0, 0, 4.0, 2.7],
+            [2.5, 0.0, 1.35, 0, 1, 0, 5.0, 2.7],
+            [2.5, 4.0, 1.35, 0, -1, 0, 5.0, 2.7],
+        ]
+    )
+    return points, walls
+
+
+@pytest.mark.slow
+def test_small_preset_fits_the_walls_of_a_room():
+    from omnipq.config import LossConfig
+    from omnipq.losses.supervised import layout_loss
+
+    config = ModelConfig(**model_preset("small"))
+    torch.manual_seed(0)
+    model = build_model(config).train()
+    rooms = [box_room(config.num_points, seed) for seed in range(2)]
+    points = torch.stack([r[0] for r in rooms])
+    walls = torch.stack([r[1] for r in rooms])
+    mask = torch.ones(2, 4, dtype=torch.bool)
+    labelled = torch.ones(2, dtype=torch.bool)
+    plan = model.plan_sampling(points)
+    optim = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=5e-4)
+    losses = []
+    for _ in range(40):
+        loss = layout_loss(model(points, plan), walls, mask, labelled, LossConfig())
+        optim.zero_grad()
+        loss.total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1)
+        optim.step()
+        losses.append(loss)
+    # Centre + normal + size of the positives must be learnt, not just the score prior.
+    first, last = losses[0], losses[-1]
+    assert last.total < 0.3 * first.total
+    assert last.center + last.size < 0.2 * (first.center + first.size)

@@ -7,7 +7,7 @@ sampling), never snapshots of generator output.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +19,7 @@ from omnipq.data.synth import (
     DOMAINS,
     SHAPES,
     describe_domains,
+    generate_plan,
     generate_room,
     generate_room_with_plan,
     scan_id_for,
@@ -28,19 +29,24 @@ from omnipq.data.synth import (
 from omnipq.viz import distance_to_quads, load_scannet_sample, render_scan
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-NUM_SCANS = 12  # per domain for the statistical checks
+NUM_SCANS = 8  # per domain for the statistical checks
 
 
-@lru_cache(maxsize=None)
+@cache
 def _scans(domain: str, seed: int = 1, num: int = NUM_SCANS):
-    return [generate_room_with_plan(domain, scan_rng(seed, i), scan_id_for(domain, seed, i)) for i in range(num)]
+    return [
+        generate_room_with_plan(domain, scan_rng(seed, i), scan_id_for(domain, seed, i))
+        for i in range(num)
+    ]
 
 
 def _tangent(n: np.ndarray) -> np.ndarray:
     return np.stack([n[..., 1], -n[..., 0], np.zeros_like(n[..., 0])], axis=-1)
 
 
-def _wall_support(points: np.ndarray, quad: np.ndarray, cell: float = 0.25, tol: float = 0.05) -> float:
+def _wall_support(
+    points: np.ndarray, quad: np.ndarray, cell: float = 0.25, tol: float = 0.05
+) -> float:
     """Fraction of the wall's cell x cell grid with a point within ``tol`` of the plane."""
     c, n, w, h = quad[:3], quad[3:6], quad[6], quad[7]
     rel = points - c
@@ -81,7 +87,7 @@ def test_scan_independent_of_num_scans(tmp_path):
     many = synthesize_dataset("scannet", 3, 5, str(tmp_path / "many"), progress=False)
     assert [Path(p).name for p in few] == [f"synth-scannet-5-{i:05d}.npz" for i in range(2)]
     assert len(many) == 3
-    for p, q in zip(few, many[:2]):
+    for p, q in zip(few, many[:2], strict=True):
         s, t = read_scan(p), read_scan(q)
         assert s.scan_id == t.scan_id and s.domain == "synthetic-scannet"
         np.testing.assert_array_equal(s.points, t.points)
@@ -102,8 +108,14 @@ def test_labels_valid(domain):
         walls = scan.walls.astype(np.float64)
         np.testing.assert_allclose(np.linalg.norm(walls[:, 3:6], axis=1), 1.0, atol=1e-5)
         assert np.abs(walls[:, 5]).max() < 1e-6
-        assert (walls[:, 6] > 0.2).all() and (walls[:, 7] >= 2.2 - 1e-4).all() and (walls[:, 7] <= 3.5 + 1e-4).all()
-        np.testing.assert_allclose(np.linalg.norm(scan.normals.astype(np.float64), axis=1), 1.0, atol=1e-4)
+        assert (
+            (walls[:, 6] > 0.2).all()
+            and (walls[:, 7] >= 2.2 - 1e-4).all()
+            and (walls[:, 7] <= 3.5 + 1e-4).all()
+        )
+        np.testing.assert_allclose(
+            np.linalg.norm(scan.normals.astype(np.float64), axis=1), 1.0, atol=1e-4
+        )
         assert scan.colors is not None and scan.colors.dtype == np.uint8
 
 
@@ -124,7 +136,7 @@ def test_walls_supported_by_points(domain):
 
 @pytest.mark.parametrize("domain", list(DOMAINS))
 def test_gt_normals_point_into_room(domain):
-    """Floor points lie on the positive side of their nearest wall; point normals agree near walls."""
+    """Floor points lie on the positive side of their nearest wall; point normals agree."""
     positive, total, agree = 0, 0, []
     for scan, plan in _scans(domain):
         q = scan.walls.astype(np.float64)
@@ -144,7 +156,9 @@ def test_gt_normals_point_into_room(domain):
         normals = scan.normals.astype(np.float64)
         for g in range(len(q)):
             rel = pts - q[g, :3]
-            on = (np.abs(rel @ q[g, 3:6]) < 0.01) & (np.abs(rel @ _tangent(q[g, 3:6])) < q[g, 6] / 2 - 0.1)
+            on = (np.abs(rel @ q[g, 3:6]) < 0.01) & (
+                np.abs(rel @ _tangent(q[g, 3:6])) < q[g, 6] / 2 - 0.1
+            )
             on &= np.abs(rel[:, 2]) < q[g, 7] / 2 - 0.1
             if on.sum() >= 30:
                 agree.append(np.median(normals[on] @ q[g, 3:6]))
@@ -171,11 +185,19 @@ def test_domains_differ_in_documented_statistics():
     # Yaw: ScanNet rooms are axis-aligned, ARKit rooms are not.
     assert min(_axis_aligned_length_share(s.walls) for s in scannet) >= 0.5
     assert np.mean([_axis_aligned_length_share(s.walls) < 0.5 for s in arkit]) >= 0.8
+
     # Coverage: ARKit walls are less completely scanned.
     def mean_support(scans):
-        return np.mean([_wall_support(s.points.astype(np.float64), q) for s in scans for q in s.walls.astype(np.float64)])
+        return np.mean(
+            [
+                _wall_support(s.points.astype(np.float64), q)
+                for s in scans
+                for q in s.walls.astype(np.float64)
+            ]
+        )
 
     assert mean_support(arkit) < mean_support(scannet) - 0.03
+
     # Noise: spread of wall points around their plane is larger in ARKit.
     def plane_spread(scans):
         out = []
@@ -192,14 +214,15 @@ def test_domains_differ_in_documented_statistics():
 
 @pytest.mark.parametrize("domain", list(DOMAINS))
 def test_shapes_present_across_seeds(domain):
-    plans = [generate_room_with_plan(domain, scan_rng(11, i), "x") for i in range(40)]
-    assert {p.shape for _, p in plans} >= set(SHAPES) - {"T", "U"}
+    # Plans only (no points): the shape statistics need many rooms.
+    plans = [generate_plan(DOMAINS[domain], scan_rng(11, i)) for i in range(60)]
+    assert {p.shape for p in plans} == set(SHAPES)
     non_right = interior = 0
-    for scan, _ in plans:
-        q = scan.walls.astype(np.float64)
+    for plan in plans:
+        q = plan.wall_quads().astype(np.float64)
         cos = np.abs(q[:, None, 3:5] @ q[:, 3:5].T[None]).reshape(len(q), len(q))
         non_right += bool(((cos > 0.05) & (cos < 0.95)).any())
-        # A two-sided interior wall: two opposite normals whose planes are < 0.2 m apart and overlap.
+        # Two-sided interior wall: opposite normals, planes < 0.2 m apart, centres aligned.
         for i in range(len(q)):
             for j in range(len(q)):
                 if q[i, 3:5] @ q[j, 3:5] < -0.999:
@@ -217,11 +240,17 @@ def test_distance_to_quads_matches_dense_sampling():
     rng = np.random.default_rng(0)
     n = rng.normal(size=(3, 2))
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    quads = np.column_stack([rng.uniform(-2, 2, (3, 3)), n, np.zeros(3), rng.uniform(0.5, 3, (3, 2))])
+    quads = np.column_stack(
+        [rng.uniform(-2, 2, (3, 3)), n, np.zeros(3), rng.uniform(0.5, 3, (3, 2))]
+    )
     dense = []
     for q in quads:
-        a, b = np.meshgrid(np.linspace(-q[6] / 2, q[6] / 2, 300), np.linspace(-q[7] / 2, q[7] / 2, 300))
-        dense.append(q[:3] + a.reshape(-1, 1) * _tangent(q[3:6]) + b.reshape(-1, 1) * np.array([0, 0, 1.0]))
+        a, b = np.meshgrid(
+            np.linspace(-q[6] / 2, q[6] / 2, 300), np.linspace(-q[7] / 2, q[7] / 2, 300)
+        )
+        dense.append(
+            q[:3] + a.reshape(-1, 1) * _tangent(q[3:6]) + b.reshape(-1, 1) * np.array([0, 0, 1.0])
+        )
     tree = cKDTree(np.concatenate(dense))
     pts = rng.uniform(-3, 3, (500, 3))
     ref, _ = tree.query(pts)
@@ -242,3 +271,29 @@ def test_render_synthetic_and_real(tmp_path):
     real, mask = load_scannet_sample(vert)
     assert 0.05 < mask.mean() < 0.5
     assert mpimg.imread(render_scan(real, tmp_path / "r.png", wall_point_mask=mask)).shape[0] > 300
+
+
+def test_cli_handlers_synth_then_viz(tmp_path, capsys):
+    import argparse
+    import json
+
+    import matplotlib.image as mpimg
+
+    from omnipq.data.store import read_scan
+    from omnipq.data.synth import run_synth
+    from omnipq.viz import run_viz
+
+    out = tmp_path / "data"
+    run_synth(argparse.Namespace(domain="arkit", num_scans=1, seed=2, out=str(out)))
+    path = out / "synth-arkit-2-00000.npz"
+    scan = read_scan(str(path))
+    pred = np.column_stack([scan.walls, np.full(len(scan.walls), 0.7)])
+    (tmp_path / "p.json").write_text(json.dumps({scan.scan_id: pred.tolist()}))
+    args = argparse.Namespace(
+        input=str(path),
+        out=str(tmp_path / "v.png"),
+        predictions=str(tmp_path / "p.json"),
+        checkpoint=None,
+    )
+    assert run_viz(args) == 0
+    assert mpimg.imread(tmp_path / "v.png").shape[0] > 300

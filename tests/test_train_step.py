@@ -30,7 +30,12 @@ from omnipq.training.records import StepInputs
 from omnipq.training.state import build_train_state, step_generator
 from omnipq.training.step import pseudo_label_loss, train_step
 
-METHODS = ("supervised", "qmt", "gmf", "qmt_gmf")
+METHODS = (
+    "supervised",
+    "qmt",
+    pytest.param("gmf", marks=pytest.mark.slow),  # the mixture fit takes a few seconds
+    pytest.param("qmt_gmf", marks=pytest.mark.slow),
+)
 NO_AUGMENT = AugmentConfig(flip=False, rotate=False, scale=False)
 
 
@@ -198,7 +203,6 @@ def test_consistency_is_zero_for_identical_teacher_and_view(plain):
 
 def test_pseudo_label_loss_matches_a_float64_reference():
     from omnipq.geometry.transforms import SceneTransform
-
     from omnipq.model.output import QuadPrediction
 
     rng = np.random.default_rng(4)

@@ -38,7 +38,9 @@ def _unit_rows(normals: np.ndarray) -> np.ndarray:
     return (normals / norm).astype(np.float32)
 
 
-def load_point_cloud(path: str | Path, domain: str = "pointcloud", scan_id: str | None = None) -> Scan:
+def load_point_cloud(
+    path: str | Path, domain: str = "pointcloud", scan_id: str | None = None
+) -> Scan:
     """Read one file as an unlabelled, validated scan (colours / normals when present).
 
     Raises:

@@ -38,7 +38,9 @@ def parse_axis_alignment(meta_path: str | Path) -> np.ndarray:
         if key.strip() == "axisAlignment":
             numbers = [float(v) for v in value.split()]
             if len(numbers) != 16:
-                raise ScanError(str(meta_path), f"axisAlignment has {len(numbers)} numbers, expected 16")
+                raise ScanError(
+                    str(meta_path), f"axisAlignment has {len(numbers)} numbers, expected 16"
+                )
             return np.array(numbers, dtype=np.float64).reshape(4, 4)
     return np.eye(4)
 
@@ -127,7 +129,9 @@ def walls_from_scenecad(polygons: list[np.ndarray], axis_alignment: np.ndarray) 
     "oriented towards the interior" convention.
     """
     aligned = [
-        _apply_homogeneous(np.asarray(axis_alignment, np.float64), _y_up_to_z_up(np.asarray(p, np.float64)))
+        _apply_homogeneous(
+            np.asarray(axis_alignment, np.float64), _y_up_to_z_up(np.asarray(p, np.float64))
+        )
         for p in polygons
         if len(p)
     ]
@@ -161,7 +165,9 @@ def read_scenecad_polygons(path: str | Path) -> list[np.ndarray]:
         verts = np.asarray(planes["verts"], np.float64).reshape(-1, 3)
         return [verts[np.asarray(index, np.int64)] for index in planes["quads"]]
     except (OSError, ValueError, KeyError, IndexError, TypeError) as error:
-        raise ScanError(source, f"not a SceneCAD scannet_planes file ({type(error).__name__}: {error})") from None
+        raise ScanError(
+            source, f"not a SceneCAD scannet_planes file ({type(error).__name__}: {error})"
+        ) from None
 
 
 def load_scenecad_json(path: str | Path, axis_alignment: np.ndarray | None = None) -> np.ndarray:

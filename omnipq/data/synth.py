@@ -189,17 +189,35 @@ def describe_domains() -> str:
         ("normal noise sigma", lambda p: f"{p.normal_noise:g}"),
         ("outliers (fraction)", lambda p: _fmt_range(p.outlier_fraction)),
         ("wall length with furniture", lambda p: _fmt_range(p.furniture_fill)),
-        ("free-standing groups / clutter items", lambda p: f"{_fmt_range(p.num_free_items)} / {_fmt_range(p.num_clutter)}"),
-        ("scan holes (count, radius m)", lambda p: f"{_fmt_range(p.num_holes)}, {_fmt_range(p.hole_radius)}"),
-        ("ceiling present (prob., band m)", lambda p: f"{p.ceiling_probability:g}, {_fmt_range(p.ceiling_band)}"),
-        ("scan stops below ceiling (prob., height m)", lambda p: f"{p.height_cut_probability:g}, {_fmt_range(p.height_cut)}"),
-        ("unscanned sector (prob., degrees)", lambda p: f"{p.sector_probability:g}, {_fmt_range(p.sector_degrees)}"),
+        (
+            "free-standing groups / clutter items",
+            lambda p: f"{_fmt_range(p.num_free_items)} / {_fmt_range(p.num_clutter)}",
+        ),
+        (
+            "scan holes (count, radius m)",
+            lambda p: f"{_fmt_range(p.num_holes)}, {_fmt_range(p.hole_radius)}",
+        ),
+        (
+            "ceiling present (prob., band m)",
+            lambda p: f"{p.ceiling_probability:g}, {_fmt_range(p.ceiling_band)}",
+        ),
+        (
+            "scan stops below ceiling (prob., height m)",
+            lambda p: f"{p.height_cut_probability:g}, {_fmt_range(p.height_cut)}",
+        ),
+        (
+            "unscanned sector (prob., degrees)",
+            lambda p: f"{p.sector_probability:g}, {_fmt_range(p.sector_degrees)}",
+        ),
         ("density jitter (log-normal sigma)", lambda p: f"{p.density_jitter:g}"),
         ("partial interior wall (prob.)", lambda p: f"{p.partition_probability:g}"),
         ("plans rect/L/T/U/poly", lambda p: "/".join(f"{w:g}" for w in p.shape_weights)),
     ]
     names = list(DOMAINS)
-    lines = ["| parameter | " + " | ".join(f"`{n}`" for n in names) + " |", "|---" * (len(names) + 1) + "|"]
+    lines = [
+        "| parameter | " + " | ".join(f"`{n}`" for n in names) + " |",
+        "|---" * (len(names) + 1) + "|",
+    ]
     for label, fmt in rows:
         lines.append(f"| {label} | " + " | ".join(fmt(DOMAINS[n]) for n in names) + " |")
     return "\n".join(lines)
@@ -237,7 +255,9 @@ def _segments_cross(p1, p2, q1, q2) -> bool:
     def orient(a, b, c):
         return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
 
-    return (orient(p1, p2, q1) * orient(p1, p2, q2) < 0) and (orient(q1, q2, p1) * orient(q1, q2, p2) < 0)
+    return (orient(p1, p2, q1) * orient(p1, p2, q2) < 0) and (
+        orient(q1, q2, p1) * orient(q1, q2, p2) < 0
+    )
 
 
 def _is_simple(polygon: np.ndarray, min_edge: float = 0.25) -> bool:
@@ -292,14 +312,25 @@ def _plan_rect(w: float, d: float) -> np.ndarray:
 
 def _plan_l(rng, w, d) -> np.ndarray:
     a, b = rng.uniform(0.3, 0.6) * w, rng.uniform(0.3, 0.6) * d
-    return np.array([[0, 0], [w, 0], [w, d - b], [w - a, d - b], [w - a, d], [0, d]], dtype=np.float64)
+    return np.array(
+        [[0, 0], [w, 0], [w, d - b], [w - a, d - b], [w - a, d], [0, d]], dtype=np.float64
+    )
 
 
 def _plan_t(rng, w, d) -> np.ndarray:
     a, b = rng.uniform(0.4, 0.7) * w, rng.uniform(0.35, 0.6) * d
     x0 = rng.uniform(0.15 * w, w - a - 0.15 * w)
     return np.array(
-        [[x0, 0], [x0 + a, 0], [x0 + a, d - b], [w, d - b], [w, d], [0, d], [0, d - b], [x0, d - b]],
+        [
+            [x0, 0],
+            [x0 + a, 0],
+            [x0 + a, d - b],
+            [w, d - b],
+            [w, d],
+            [0, d],
+            [0, d - b],
+            [x0, d - b],
+        ],
         dtype=np.float64,
     )
 
@@ -319,8 +350,14 @@ def _plan_poly(rng, w, d) -> np.ndarray:
         # A general convex room: vertices on a jittered ellipse.
         k = int(rng.integers(5, 8))
         ang = np.sort(rng.uniform(0, 2 * np.pi, k))
-        ang = np.linspace(0, 2 * np.pi, k, endpoint=False) + rng.uniform(-0.25, 0.25, k) + rng.uniform(0, 6.3)
-        pts = np.stack([w / 2 * np.cos(ang), d / 2 * np.sin(ang)], axis=1) * rng.uniform(0.85, 1.0, (k, 1))
+        ang = (
+            np.linspace(0, 2 * np.pi, k, endpoint=False)
+            + rng.uniform(-0.25, 0.25, k)
+            + rng.uniform(0, 6.3)
+        )
+        pts = np.stack([w / 2 * np.cos(ang), d / 2 * np.sin(ang)], axis=1) * rng.uniform(
+            0.85, 1.0, (k, 1)
+        )
         return pts - pts.min(axis=0)
     poly = _plan_rect(w, d)
     if rng.random() < 0.5:
@@ -355,7 +392,10 @@ def _add_notch(rng, polygon: np.ndarray) -> np.ndarray:
     if rng.random() < 0.6:
         width, depth = rng.uniform(0.3, 0.8), rng.uniform(0.2, 0.5)  # pilaster / column
     else:
-        width, depth = rng.uniform(1.0, min(2.2, lengths[i] - 1.0)), -rng.uniform(0.4, 1.0)  # alcove
+        width, depth = (
+            rng.uniform(1.0, min(2.2, lengths[i] - 1.0)),
+            -rng.uniform(0.4, 1.0),
+        )  # alcove
     s0 = rng.uniform(0.5, lengths[i] - width - 0.5)
     a, b = polygon[i] + s0 * t, polygon[i] + (s0 + width) * t
     notch = np.array([a, a + depth * inward, b + depth * inward, b])
@@ -392,8 +432,10 @@ class RoomPlan:
         """(G, 8) SceneCAD-convention quads, normals pointing into the room."""
         return np.stack(
             [
-                quads_from_segment(s, e, self.floor_z, self.floor_z + self.height, interior_side=1.0)
-                for s, e in zip(self.wall_starts, self.wall_ends)
+                quads_from_segment(
+                    s, e, self.floor_z, self.floor_z + self.height, interior_side=1.0
+                )
+                for s, e in zip(self.wall_starts, self.wall_ends, strict=True)
             ]
         ).astype(np.float32)
 
@@ -499,11 +541,25 @@ WALL, FLOOR, CEILING, FURNITURE, OUTSIDE, WALL_ITEM = range(6)
 # Relative sampling density: reconstructed meshes carry more vertices on detailed furniture.
 WALL_DENSITY, FURNITURE_DENSITY = 0.7, 2.0
 
-_WALL_COLORS = np.array([[228, 224, 214], [210, 214, 218], [236, 230, 210], [196, 190, 180], [220, 208, 190]])
-_FLOOR_COLORS = np.array([[150, 110, 75], [120, 120, 118], [170, 140, 100], [90, 80, 70], [185, 175, 160]])
+_WALL_COLORS = np.array(
+    [[228, 224, 214], [210, 214, 218], [236, 230, 210], [196, 190, 180], [220, 208, 190]]
+)
+_FLOOR_COLORS = np.array(
+    [[150, 110, 75], [120, 120, 118], [170, 140, 100], [90, 80, 70], [185, 175, 160]]
+)
 _ITEM_COLORS = np.array(
-    [[90, 60, 40], [160, 130, 95], [200, 200, 200], [60, 60, 65], [120, 40, 40], [40, 70, 110],
-     [180, 160, 120], [80, 110, 80], [230, 230, 225], [30, 30, 30]]
+    [
+        [90, 60, 40],
+        [160, 130, 95],
+        [200, 200, 200],
+        [60, 60, 65],
+        [120, 40, 40],
+        [40, 70, 110],
+        [180, 160, 120],
+        [80, 110, 80],
+        [230, 230, 225],
+        [30, 30, 30],
+    ]
 )
 
 
@@ -519,7 +575,9 @@ class _Surfaces:
     wall: list = field(default_factory=list)
     color: list = field(default_factory=list)
     density: list = field(default_factory=list)
-    wave: list = field(default_factory=list)  # (amplitude, period, phase) of a displacement along the normal
+    wave: list = field(
+        default_factory=list
+    )  # (amplitude, period, phase) of a displacement along the normal
 
     def add(self, origin, u, v, normal, kind, color, density=1.0, wall=-1, wave=(0.0, 1.0, 0.0)):
         self.origin.append(np.asarray(origin, np.float64))
@@ -532,7 +590,9 @@ class _Surfaces:
         self.density.append(density)
         self.wave.append(wave)
 
-    def add_box(self, center_xy, z0, yaw, length, depth, height, color, density=FURNITURE_DENSITY, skip=()):
+    def add_box(
+        self, center_xy, z0, yaw, length, depth, height, color, density=FURNITURE_DENSITY, skip=()
+    ):
         """An oriented box standing at ``z0``; faces ``+x -x +y -y top`` unless in ``skip``."""
         ax = np.array([np.cos(yaw), np.sin(yaw), 0.0])
         ay = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
@@ -579,7 +639,9 @@ def _wall_frame(plan: RoomPlan, i: int):
     return s, t, _left(t), length
 
 
-def _project_occluder(plan: RoomPlan, corners: np.ndarray, z_top: float, max_gap: float = 0.3) -> list:
+def _project_occluder(
+    plan: RoomPlan, corners: np.ndarray, z_top: float, max_gap: float = 0.3
+) -> list:
     """Wall regions hidden by a footprint standing within ``max_gap`` in front of a wall."""
     out = []
     for i in range(plan.num_walls):
@@ -601,7 +663,13 @@ def _footprint_ok(plan: RoomPlan, corners: np.ndarray, obstacles: list) -> bool:
         return False
     if points_in_polygon(plan.polygon, shrunk).any():
         return False
-    return not any(_rects_overlap(shrunk, o) for o in obstacles)
+    if not obstacles:
+        return True
+    stacked = np.asarray(obstacles)  # (K, 4, 2)
+    lo, hi = shrunk.min(0), shrunk.max(0)
+    # Bounding boxes first; the separating-axis test only for the few that touch.
+    near = np.flatnonzero(((stacked.min(1) < hi) & (stacked.max(1) > lo)).all(1))
+    return not any(_rects_overlap(shrunk, stacked[k]) for k in near)
 
 
 # Furniture against walls: (name, length along wall, depth, height) ranges.
@@ -618,7 +686,9 @@ _WALL_ITEMS = (
 _WALL_ITEM_P = np.array([0.2, 0.1, 0.15, 0.15, 0.08, 0.1, 0.07, 0.15])
 
 
-def _add_item(scene: _Scene, rng, name: str, center_xy, yaw, length, depth, height, z0, against_wall):
+def _add_item(
+    scene: _Scene, rng, name: str, center_xy, yaw, length, depth, height, z0, against_wall
+):
     """Geometry of one furniture item; returns the surfaces on top (for clutter)."""
     surf = scene.surfaces
     color = _ITEM_COLORS[int(rng.integers(len(_ITEM_COLORS)))]
@@ -639,7 +709,15 @@ def _add_item(scene: _Scene, rng, name: str, center_xy, yaw, length, depth, heig
         case "chair":
             seat = 0.45
             surf.add_box(center_xy, z0 + seat - 0.04, yaw, length, depth, 0.04, color)
-            surf.add_box(center_xy - (depth / 2 - 0.03) * ay, z0 + seat, yaw, length, 0.04, rng.uniform(0.35, 0.5), color)
+            surf.add_box(
+                center_xy - (depth / 2 - 0.03) * ay,
+                z0 + seat,
+                yaw,
+                length,
+                0.04,
+                rng.uniform(0.35, 0.5),
+                color,
+            )
             for sx in (-1, 1):
                 for sy in (-1, 1):
                     p = center_xy + sx * (length / 2 - 0.03) * ax + sy * (depth / 2 - 0.03) * ay
@@ -647,34 +725,89 @@ def _add_item(scene: _Scene, rng, name: str, center_xy, yaw, length, depth, heig
         case "shelf":
             board = 0.02
             # Open front: the back panel and the boards are visible, not a closed box.
-            surf.add_box(center_xy - (depth / 2 - 0.01) * ay, z0, yaw, length, 0.02, height, color, skip=("-y",) if against_wall else ())
+            surf.add_box(
+                center_xy - (depth / 2 - 0.01) * ay,
+                z0,
+                yaw,
+                length,
+                0.02,
+                height,
+                color,
+                skip=("-y",) if against_wall else (),
+            )
             for sx in (-1, 1):
-                surf.add_box(center_xy + sx * (length / 2 - board / 2) * ax, z0, yaw, board, depth, height, color)
+                surf.add_box(
+                    center_xy + sx * (length / 2 - board / 2) * ax,
+                    z0,
+                    yaw,
+                    board,
+                    depth,
+                    height,
+                    color,
+                )
             for zb in np.linspace(z0 + 0.05, z0 + height - board, int(rng.integers(3, 6))):
-                surf.add_box(center_xy, zb, yaw, length - 2 * board, depth, board, color, density=0.7)
+                surf.add_box(
+                    center_xy, zb, yaw, length - 2 * board, depth, board, color, density=0.7
+                )
                 if rng.random() < 0.6:  # books and boxes on the boards
                     fill = rng.uniform(0.2, 0.9) * (length - 0.1)
                     off = rng.uniform(-(length - 0.1 - fill) / 2, (length - 0.1 - fill) / 2)
-                    surf.add_box(center_xy + off * ax, zb + board, yaw, fill, depth * 0.8, rng.uniform(0.12, 0.3),
-                                 _ITEM_COLORS[int(rng.integers(len(_ITEM_COLORS)))], skip=back)
+                    surf.add_box(
+                        center_xy + off * ax,
+                        zb + board,
+                        yaw,
+                        fill,
+                        depth * 0.8,
+                        rng.uniform(0.12, 0.3),
+                        _ITEM_COLORS[int(rng.integers(len(_ITEM_COLORS)))],
+                        skip=back,
+                    )
         case "bed":
             surf.add_box(center_xy, z0, yaw, length, depth, height, color, skip=back)
-            surf.add_box(center_xy - (depth / 2 - 0.04) * ay, z0, yaw, length + 0.05, 0.06, height + rng.uniform(0.3, 0.6), color, skip=back)
+            surf.add_box(
+                center_xy - (depth / 2 - 0.04) * ay,
+                z0,
+                yaw,
+                length + 0.05,
+                0.06,
+                height + rng.uniform(0.3, 0.6),
+                color,
+                skip=back,
+            )
             if rng.random() < 0.7:  # pillows / duvet bulge
-                scene.blobs.append((np.r_[center_xy - (depth / 2 - 0.3) * ay, z0 + height + 0.06], np.array([length * 0.35, 0.2, 0.07]), color))
+                scene.blobs.append(
+                    (
+                        np.r_[center_xy - (depth / 2 - 0.3) * ay, z0 + height + 0.06],
+                        np.array([length * 0.35, 0.2, 0.07]),
+                        color,
+                    )
+                )
         case "sofa":
             base = 0.42
             surf.add_box(center_xy, z0, yaw, length, depth, base, color, skip=back)
-            surf.add_box(center_xy - (depth / 2 - 0.1) * ay, z0, yaw, length, 0.2, height, color, skip=back)
+            surf.add_box(
+                center_xy - (depth / 2 - 0.1) * ay, z0, yaw, length, 0.2, height, color, skip=back
+            )
             for sx in (-1, 1):
-                surf.add_box(center_xy + sx * (length / 2 - 0.1) * ax, z0, yaw, 0.2, depth, base + 0.2, color, skip=back)
+                surf.add_box(
+                    center_xy + sx * (length / 2 - 0.1) * ax,
+                    z0,
+                    yaw,
+                    0.2,
+                    depth,
+                    base + 0.2,
+                    color,
+                    skip=back,
+                )
         case _:
             surf.add_box(center_xy, z0, yaw, length, depth, height, color, skip=back)
             tops.append((center_xy, yaw, length, depth, z0 + height))
     return tops
 
 
-def _place_wall_furniture(scene: _Scene, params: DomainParams, rng, obstacles: list, tops: list) -> None:
+def _place_wall_furniture(
+    scene: _Scene, params: DomainParams, rng, obstacles: list, tops: list
+) -> None:
     plan = scene.plan
     fill = _u(rng, params.furniture_fill)
     for i in range(plan.num_walls):
@@ -697,13 +830,28 @@ def _place_wall_furniture(scene: _Scene, params: DomainParams, rng, obstacles: l
             if not _footprint_ok(plan, corners, obstacles):
                 continue
             obstacles.append(corners)
-            tops.extend(_add_item(scene, rng, name, center, yaw, lw, dp, ht, plan.floor_z, against_wall=True))
+            tops.extend(
+                _add_item(
+                    scene, rng, name, center, yaw, lw, dp, ht, plan.floor_z, against_wall=True
+                )
+            )
             if name not in ("desk",):
                 scene.footprints.append(corners)
             scene.occluders.extend(_project_occluder(plan, corners, ht))
             covered += lw
             if name == "desk" and rng.random() < 0.8:
-                _try_place(scene, rng, "chair", center + (dp / 2 + 0.1) * n, yaw + np.pi + rng.normal(0, 0.3), (0.42, 0.5), (0.42, 0.5), (0.8, 0.95), obstacles, tops)
+                _try_place(
+                    scene,
+                    rng,
+                    "chair",
+                    center + (dp / 2 + 0.1) * n,
+                    yaw + np.pi + rng.normal(0, 0.3),
+                    (0.42, 0.5),
+                    (0.42, 0.5),
+                    (0.8, 0.95),
+                    obstacles,
+                    tops,
+                )
 
 
 def _try_place(scene, rng, name, center, yaw, lr, dr, hr, obstacles, tops) -> bool:
@@ -712,7 +860,9 @@ def _try_place(scene, rng, name, center, yaw, lr, dr, hr, obstacles, tops) -> bo
     if not _footprint_ok(scene.plan, corners, obstacles):
         return False
     obstacles.append(corners)
-    tops.extend(_add_item(scene, rng, name, center, yaw, lw, dp, ht, scene.plan.floor_z, against_wall=False))
+    tops.extend(
+        _add_item(scene, rng, name, center, yaw, lw, dp, ht, scene.plan.floor_z, against_wall=False)
+    )
     if name not in ("table", "chair"):
         scene.footprints.append(corners)
     scene.occluders.extend(_project_occluder(scene.plan, corners, ht))
@@ -726,7 +876,9 @@ def _random_free_point(plan: RoomPlan, rng, num: int = 64) -> np.ndarray | None:
     return ok[0] if len(ok) else None
 
 
-def _place_free_furniture(scene: _Scene, params: DomainParams, rng, obstacles: list, tops: list) -> None:
+def _place_free_furniture(
+    scene: _Scene, params: DomainParams, rng, obstacles: list, tops: list
+) -> None:
     plan = scene.plan
     base_yaw = float(np.arctan2(*(plan.polygon[1] - plan.polygon[0])[::-1]))
     for _ in range(int(rng.integers(params.num_free_items[0], params.num_free_items[1] + 1))):
@@ -735,24 +887,86 @@ def _place_free_furniture(scene: _Scene, params: DomainParams, rng, obstacles: l
             if p is None:
                 break
             aligned = rng.random() < 0.8
-            yaw = base_yaw + int(rng.integers(4)) * np.pi / 2 + (rng.normal(0, 0.05) if aligned else rng.uniform(0, np.pi))
+            yaw = (
+                base_yaw
+                + int(rng.integers(4)) * np.pi / 2
+                + (rng.normal(0, 0.05) if aligned else rng.uniform(0, np.pi))
+            )
             kind = rng.choice(["table", "sofa", "bed", "cabinet", "table"])
             match kind:
                 case "table":
-                    ok = _try_place(scene, rng, "table", p, yaw, (0.8, 2.0), (0.6, 1.1), (0.7, 0.78), obstacles, tops)
+                    ok = _try_place(
+                        scene,
+                        rng,
+                        "table",
+                        p,
+                        yaw,
+                        (0.8, 2.0),
+                        (0.6, 1.1),
+                        (0.7, 0.78),
+                        obstacles,
+                        tops,
+                    )
                     if ok:
                         ax = np.array([np.cos(yaw), np.sin(yaw)])
                         for _c in range(int(rng.integers(1, 5))):
                             side = rng.choice([-1, 1])
-                            cp = p + side * _left(ax) * rng.uniform(0.55, 0.8) + ax * rng.uniform(-0.6, 0.6)
-                            _try_place(scene, rng, "chair", cp, yaw + (np.pi if side > 0 else 0) + rng.normal(0, 0.3),
-                                       (0.42, 0.5), (0.42, 0.5), (0.8, 0.95), obstacles, tops)
+                            cp = (
+                                p
+                                + side * _left(ax) * rng.uniform(0.55, 0.8)
+                                + ax * rng.uniform(-0.6, 0.6)
+                            )
+                            _try_place(
+                                scene,
+                                rng,
+                                "chair",
+                                cp,
+                                yaw + (np.pi if side > 0 else 0) + rng.normal(0, 0.3),
+                                (0.42, 0.5),
+                                (0.42, 0.5),
+                                (0.8, 0.95),
+                                obstacles,
+                                tops,
+                            )
                 case "sofa":
-                    ok = _try_place(scene, rng, "sofa", p, yaw, (1.6, 2.4), (0.8, 1.0), (0.8, 0.9), obstacles, tops)
+                    ok = _try_place(
+                        scene,
+                        rng,
+                        "sofa",
+                        p,
+                        yaw,
+                        (1.6, 2.4),
+                        (0.8, 1.0),
+                        (0.8, 0.9),
+                        obstacles,
+                        tops,
+                    )
                 case "bed":
-                    ok = _try_place(scene, rng, "bed", p, yaw, (1.4, 2.0), (1.9, 2.1), (0.45, 0.6), obstacles, tops)
+                    ok = _try_place(
+                        scene,
+                        rng,
+                        "bed",
+                        p,
+                        yaw,
+                        (1.4, 2.0),
+                        (1.9, 2.1),
+                        (0.45, 0.6),
+                        obstacles,
+                        tops,
+                    )
                 case _:
-                    ok = _try_place(scene, rng, "cabinet", p, yaw, (0.5, 1.5), (0.4, 0.8), (0.6, 1.3), obstacles, tops)
+                    ok = _try_place(
+                        scene,
+                        rng,
+                        "cabinet",
+                        p,
+                        yaw,
+                        (0.5, 1.5),
+                        (0.4, 0.8),
+                        (0.6, 1.3),
+                        obstacles,
+                        tops,
+                    )
             if ok:
                 break
 
@@ -789,6 +1003,18 @@ def _place_clutter(scene: _Scene, params: DomainParams, rng, obstacles: list, to
             scene.blobs.append((np.r_[p, z + radii[2]], radii, color))
 
 
+def _free_interval(rng, used: list, length: float, width: float, margin: float = 0.15):
+    """Start of a free stretch ``width`` long on a wall (recorded in ``used``), or None."""
+    if width > length - 2 * margin:
+        return None
+    for _ in range(6):
+        a = rng.uniform(margin, length - width - margin)
+        if all(a + width < u0 - 0.1 or a > u1 + 0.1 for u0, u1 in used):
+            used.append((a, a + width))
+            return a
+    return None
+
+
 def _add_openings(scene: _Scene, params: DomainParams, rng, obstacles: list) -> None:
     """Doors and windows (holes in the wall), plus what hangs on or in front of walls."""
     plan, surf = scene.plan, scene.surfaces
@@ -799,74 +1025,139 @@ def _add_openings(scene: _Scene, params: DomainParams, rng, obstacles: list) -> 
         s3, t3, n3 = np.r_[s, plan.floor_z], np.r_[t, 0.0], np.r_[n, 0.0]
         used: list[tuple[float, float]] = []
 
-        def free_interval(width, margin=0.15):
-            if width > length - 2 * margin:
-                return None
-            for _ in range(6):
-                a = rng.uniform(margin, length - width - margin)
-                if all(a + width < u0 - 0.1 or a > u1 + 0.1 for u0, u1 in used):
-                    used.append((a, a + width))
-                    return a
-            return None
-
         if (i == door_wall or rng.random() < 0.2) and length > 1.2:
             dw, dh = rng.uniform(0.75, 1.0), min(rng.uniform(1.95, 2.15), h - 0.1)
-            a = free_interval(dw)
+            a = _free_interval(rng, used, length, dw)
             if a is not None:
                 scene.openings.append(_Opening(i, a, a + dw, -1.0, dh))
                 # Keep furniture out of the door's swing.
-                obstacles.append(rect_corners(s + (a + dw / 2) * t + 0.45 * n, float(np.arctan2(t[1], t[0])), dw + 0.2, 0.9))
+                obstacles.append(
+                    rect_corners(
+                        s + (a + dw / 2) * t + 0.45 * n,
+                        float(np.arctan2(t[1], t[0])),
+                        dw + 0.2,
+                        0.9,
+                    )
+                )
                 if rng.random() < 0.4:  # open door leaf standing in the room
                     ang = rng.uniform(1.2, 1.8)
                     hinge = s + a * t
                     leaf_dir = np.cos(ang) * t + np.sin(ang) * n
-                    surf.add(np.r_[hinge, plan.floor_z], np.r_[leaf_dir * dw, 0], [0, 0, dh], np.r_[_left(leaf_dir), 0], FURNITURE, _ITEM_COLORS[1])
+                    surf.add(
+                        np.r_[hinge, plan.floor_z],
+                        np.r_[leaf_dir * dw, 0],
+                        [0, 0, dh],
+                        np.r_[_left(leaf_dir), 0],
+                        FURNITURE,
+                        _ITEM_COLORS[1],
+                    )
                 if rng.random() < params.door_leak_probability:
                     # The next room seen through the doorway: floor and a far wall behind this wall.
                     depth, spread = rng.uniform(0.4, 1.2), rng.uniform(0.1, 0.4)
                     o = s3 + (a - spread) * t3 - 0.02 * n3
-                    surf.add(o, t3 * (dw + 2 * spread), -n3 * depth, [0, 0, 1], OUTSIDE, _FLOOR_COLORS[int(rng.integers(5))], 0.4)
-                    surf.add(o - n3 * depth, t3 * (dw + 2 * spread), [0, 0, dh + 0.3], n3, OUTSIDE, _WALL_COLORS[int(rng.integers(5))], 0.3)
+                    surf.add(
+                        o,
+                        t3 * (dw + 2 * spread),
+                        -n3 * depth,
+                        [0, 0, 1],
+                        OUTSIDE,
+                        _FLOOR_COLORS[int(rng.integers(5))],
+                        0.4,
+                    )
+                    surf.add(
+                        o - n3 * depth,
+                        t3 * (dw + 2 * spread),
+                        [0, 0, dh + 0.3],
+                        n3,
+                        OUTSIDE,
+                        _WALL_COLORS[int(rng.integers(5))],
+                        0.3,
+                    )
         if length > 1.5 and rng.random() < 0.35 and not plan.is_partition[i]:
             for _ in range(int(rng.integers(1, 3))):
                 ww = rng.uniform(0.6, min(2.2, length - 0.6))
                 sill = rng.uniform(0.6, 1.0)
                 top = min(sill + rng.uniform(0.9, 1.6), h - 0.15)
-                a = free_interval(ww, 0.3)
+                a = _free_interval(rng, used, length, ww, 0.3)
                 if a is None:
                     continue
                 scene.openings.append(_Opening(i, a, a + ww, sill, top))
                 # Window sill board and the frame give a few points in the opening.
-                surf.add(s3 + (a - 0.05) * t3 + sill * np.array([0, 0, 1]), t3 * (ww + 0.1), n3 * 0.2, [0, 0, 1], WALL_ITEM, _WALL_COLORS[0], 0.8)
+                surf.add(
+                    s3 + (a - 0.05) * t3 + sill * np.array([0, 0, 1]),
+                    t3 * (ww + 0.1),
+                    n3 * 0.2,
+                    [0, 0, 1],
+                    WALL_ITEM,
+                    _WALL_COLORS[0],
+                    0.8,
+                )
                 if rng.random() < 0.4:
                     # Curtains: a wavy surface in front of the window, hiding the wall behind.
-                    off, c0, c1 = rng.uniform(0.06, 0.15), a - rng.uniform(0.1, 0.3), a + ww + rng.uniform(0.1, 0.3)
+                    off, c0, c1 = (
+                        rng.uniform(0.06, 0.15),
+                        a - rng.uniform(0.1, 0.3),
+                        a + ww + rng.uniform(0.1, 0.3),
+                    )
                     zb = rng.uniform(0.02, sill)
                     zt = min(top + 0.15, h - 0.02)
                     c0, c1 = max(c0, 0.0), min(c1, length)
                     color = _ITEM_COLORS[int(rng.integers(len(_ITEM_COLORS)))]
-                    for part in ((c0, c0 + rng.uniform(0.25, 0.45) * (c1 - c0)), (c1 - rng.uniform(0.25, 0.45) * (c1 - c0), c1)):
-                        surf.add(s3 + part[0] * t3 + off * n3 + zb * np.array([0, 0, 1]), t3 * (part[1] - part[0]), [0, 0, zt - zb], n3,
-                                 WALL_ITEM, color, 1.2, wave=(rng.uniform(0.02, 0.05), rng.uniform(0.12, 0.3), rng.uniform(0, 6.3)))
+                    for part in (
+                        (c0, c0 + rng.uniform(0.25, 0.45) * (c1 - c0)),
+                        (c1 - rng.uniform(0.25, 0.45) * (c1 - c0), c1),
+                    ):
+                        surf.add(
+                            s3 + part[0] * t3 + off * n3 + zb * np.array([0, 0, 1]),
+                            t3 * (part[1] - part[0]),
+                            [0, 0, zt - zb],
+                            n3,
+                            WALL_ITEM,
+                            color,
+                            1.2,
+                            wave=(
+                                rng.uniform(0.02, 0.05),
+                                rng.uniform(0.12, 0.3),
+                                rng.uniform(0, 6.3),
+                            ),
+                        )
                         scene.occluders.append(_Opening(i, part[0], part[1], zb, zt))
                 elif rng.random() < 0.35:
                     # Radiator under the window.
                     rw = min(ww, rng.uniform(0.6, 1.4))
                     c = s + (a + ww / 2) * t + 0.07 * n
                     corners = rect_corners(c, float(np.arctan2(t[1], t[0])), rw, 0.1)
-                    surf.add_box(c, plan.floor_z + 0.12, float(np.arctan2(t[1], t[0])), rw, 0.1, min(sill - 0.2, 0.6), _WALL_COLORS[0], skip=("-y",))
-                    scene.occluders.append(_Opening(i, a + ww / 2 - rw / 2, a + ww / 2 + rw / 2, 0.1, sill - 0.08))
+                    surf.add_box(
+                        c,
+                        plan.floor_z + 0.12,
+                        float(np.arctan2(t[1], t[0])),
+                        rw,
+                        0.1,
+                        min(sill - 0.2, 0.6),
+                        _WALL_COLORS[0],
+                        skip=("-y",),
+                    )
+                    scene.occluders.append(
+                        _Opening(i, a + ww / 2 - rw / 2, a + ww / 2 + rw / 2, 0.1, sill - 0.08)
+                    )
                     obstacles.append(corners)
         # Pictures, boards and screens hang a few cm in front of the wall.
         for _ in range(int(rng.poisson(0.5))):
             pw, ph = rng.uniform(0.3, 1.6), rng.uniform(0.3, 1.1)
-            a = free_interval(pw, 0.1)
+            a = _free_interval(rng, used, length, pw, 0.1)
             if a is None:
                 continue
             zc = rng.uniform(1.1, min(1.9, h - ph / 2 - 0.1))
             thick = rng.uniform(0.01, 0.06)
             color = _ITEM_COLORS[int(rng.integers(len(_ITEM_COLORS)))]
-            surf.add(s3 + a * t3 + thick * n3 + (zc - ph / 2) * np.array([0, 0, 1]), t3 * pw, [0, 0, ph], n3, WALL_ITEM, color)
+            surf.add(
+                s3 + a * t3 + thick * n3 + (zc - ph / 2) * np.array([0, 0, 1]),
+                t3 * pw,
+                [0, 0, ph],
+                n3,
+                WALL_ITEM,
+                color,
+            )
             scene.occluders.append(_Opening(i, a, a + pw, zc - ph / 2, zc + ph / 2))
 
 
@@ -880,16 +1171,47 @@ def build_scene(plan: RoomPlan, params: DomainParams, rng: np.random.Generator) 
         s, t, n, length = _wall_frame(plan, i)
         # Long-period unevenness: walls are not perfect planes in reconstructions.
         wave = (rng.uniform(0, params.wall_bow), rng.uniform(1.5, 5.0), rng.uniform(0, 6.3))
-        surf.add(np.r_[s, plan.floor_z], np.r_[t * length, 0], [0, 0, h], np.r_[n, 0], WALL, wall_color, WALL_DENSITY, wall=i, wave=wave)
+        surf.add(
+            np.r_[s, plan.floor_z],
+            np.r_[t * length, 0],
+            [0, 0, h],
+            np.r_[n, 0],
+            WALL,
+            wall_color,
+            WALL_DENSITY,
+            wall=i,
+            wave=wave,
+        )
     if plan.partition is not None:
         # End cap of the interior wall (not a GT wall: too narrow to be a SceneCAD quad).
         fp = plan.partition
         cap = fp[2] - fp[3]
-        surf.add(np.r_[fp[3], plan.floor_z], np.r_[cap, 0], [0, 0, h], np.r_[_left(cap) / np.linalg.norm(cap), 0] * -1, FURNITURE, wall_color)
+        surf.add(
+            np.r_[fp[3], plan.floor_z],
+            np.r_[cap, 0],
+            [0, 0, h],
+            np.r_[_left(cap) / np.linalg.norm(cap), 0] * -1,
+            FURNITURE,
+            wall_color,
+        )
     lo, hi = plan.polygon.min(0), plan.polygon.max(0)
     size = hi - lo
-    surf.add([lo[0], lo[1], plan.floor_z], [size[0], 0, 0], [0, size[1], 0], [0, 0, 1], FLOOR, _FLOOR_COLORS[int(rng.integers(5))])
-    surf.add([lo[0], lo[1], plan.floor_z + h], [size[0], 0, 0], [0, size[1], 0], [0, 0, -1], CEILING, wall_color)
+    surf.add(
+        [lo[0], lo[1], plan.floor_z],
+        [size[0], 0, 0],
+        [0, size[1], 0],
+        [0, 0, 1],
+        FLOOR,
+        _FLOOR_COLORS[int(rng.integers(5))],
+    )
+    surf.add(
+        [lo[0], lo[1], plan.floor_z + h],
+        [size[0], 0, 0],
+        [0, size[1], 0],
+        [0, 0, -1],
+        CEILING,
+        wall_color,
+    )
     obstacles: list[np.ndarray] = [] if plan.partition is None else [plan.partition]
     tops: list = []
     _add_openings(scene, params, rng, obstacles)
@@ -922,13 +1244,23 @@ def _sample_coverage(scene: _Scene, params: DomainParams, rng) -> _Coverage:
     hole_xy = rng.uniform(lo, hi, (num_holes, 2))
     hole_z = plan.floor_z + rng.uniform(0, plan.height, num_holes)
     holes = np.column_stack([hole_xy, hole_z, rng.uniform(*params.hole_radius, num_holes)])
-    bumps = np.column_stack([rng.uniform(lo, hi, (4, 2)), plan.floor_z + rng.uniform(0, plan.height, 4), rng.uniform(1.0, 3.0, 4)])
+    bumps = np.column_stack(
+        [
+            rng.uniform(lo, hi, (4, 2)),
+            plan.floor_z + rng.uniform(0, plan.height, 4),
+            rng.uniform(1.0, 3.0, 4),
+        ]
+    )
     sector = None
     if rng.random() < params.sector_probability:
         sector = (rng.uniform(0, 2 * np.pi), np.deg2rad(_u(rng, params.sector_degrees)))
     return _Coverage(
-        ceiling_band=_u(rng, params.ceiling_band) if rng.random() < params.ceiling_probability else 0.0,
-        height_cut=_u(rng, params.height_cut) if rng.random() < params.height_cut_probability else np.inf,
+        ceiling_band=_u(rng, params.ceiling_band)
+        if rng.random() < params.ceiling_probability
+        else 0.0,
+        height_cut=_u(rng, params.height_cut)
+        if rng.random() < params.height_cut_probability
+        else np.inf,
         sector=sector,
         centre=plan.polygon.mean(0),
         holes=holes,
@@ -1013,13 +1345,18 @@ def _sample_round(scene: _Scene, cov: _Coverage, params: DomainParams, num: int,
     wall_idx = np.flatnonzero(kind == WALL)
     if len(wall_idx):
         wi = wall[wall_idx]
-        s = ((xy[wall_idx] - plan.wall_starts[wi]) * _unit(plan.wall_ends[wi] - plan.wall_starts[wi])).sum(1)
+        s = (
+            (xy[wall_idx] - plan.wall_starts[wi]) * _unit(plan.wall_ends[wi] - plan.wall_starts[wi])
+        ).sum(1)
         hidden = _in_regions(wi, s, z_rel[wall_idx], scene.openings + scene.occluders)
         keep[wall_idx[hidden]] = False
     # The sensor never reached above the cut height (except the ceiling band, seen looking up).
     keep &= (z_rel < cov.height_cut) | (kind == CEILING)
     if cov.sector is not None:
-        ang = np.mod(np.arctan2(xy[:, 1] - cov.centre[1], xy[:, 0] - cov.centre[0]) - cov.sector[0], 2 * np.pi)
+        ang = np.mod(
+            np.arctan2(xy[:, 1] - cov.centre[1], xy[:, 0] - cov.centre[0]) - cov.sector[0],
+            2 * np.pi,
+        )
         keep &= (ang > cov.sector[1]) | (rng.random(len(pts)) < 0.04)
     for hole in cov.holes:
         near = np.flatnonzero(np.abs(pts[:, 0] - hole[0]) < hole[3])
@@ -1048,7 +1385,9 @@ def generate_room(domain: str, rng: np.random.Generator, scan_id: str) -> Scan:
     return scan
 
 
-def generate_room_with_plan(domain: str, rng: np.random.Generator, scan_id: str) -> tuple[Scan, RoomPlan]:
+def generate_room_with_plan(
+    domain: str, rng: np.random.Generator, scan_id: str
+) -> tuple[Scan, RoomPlan]:
     """:func:`generate_room` plus the plan it was drawn from, expressed in the scan's frame
     (rotated by the domain's yaw), for tests and figures."""
     if domain not in DOMAINS:
@@ -1061,13 +1400,15 @@ def generate_room_with_plan(domain: str, rng: np.random.Generator, scan_id: str)
     noise = _u(rng, params.noise_sigma)
     outlier_frac = _u(rng, params.outlier_fraction)
     num_inliers = target - int(round(outlier_frac * target))
-    parts, total = [], 0
+    parts, total, request = [], 0, int(1.8 * num_inliers)
     for _ in range(6):
-        p, n, c = _sample_round(scene, cov, params, int(1.8 * num_inliers), rng)
+        p, n, c = _sample_round(scene, cov, params, request, rng)
         parts.append((p, n, c))
         total += len(p)
         if total >= num_inliers:
             break
+        # Size the next round from this round's keep rate (heavy removal in partial scans).
+        request = int(1.2 * (num_inliers - total) / max(len(p) / request, 0.05)) + 1000
     pts = np.concatenate([q[0] for q in parts])
     nrm = np.concatenate([q[1] for q in parts])
     col = np.concatenate([q[2] for q in parts])
@@ -1137,7 +1478,9 @@ def scan_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, index]))
 
 
-def synthesize_dataset(domain: str, num_scans: int, seed: int, out: str, fs=None, progress: bool = True) -> list[str]:
+def synthesize_dataset(
+    domain: str, num_scans: int, seed: int, out: str, fs=None, progress: bool = True
+) -> list[str]:
     """Write ``<out>/<scan_id>.npz`` for scans 0..num_scans-1 and return their paths."""
     from omnipq.data.store import write_scan
 

@@ -215,7 +215,7 @@ def scan_dataset(
         list(paths),
         include_paths=True,
         override_num_blocks=max(1, len(paths)),
-        ray_remote_args={"num_cpus": ray_config.cpus_per_data_task},
+        num_cpus=ray_config.cpus_per_data_task,
         **reader_kwargs,
     )
     ds = ds.randomize_block_order()

@@ -19,6 +19,7 @@ from omnipq.model.output import LayoutOutput, QuadPrediction
 from omnipq.model.pointnet2 import (
     FeaturePropagation,
     SetAbstraction,
+    ball_query,
     farthest_point_sample,
     gather_points,
 )
@@ -44,6 +45,42 @@ class SamplingPlan(NamedTuple):
     center_idx: tuple[torch.Tensor, ...]
     group_idx: tuple[torch.Tensor, ...]
     proposal_idx: torch.Tensor
+
+
+@torch.no_grad()
+def plan_sampling(
+    points: torch.Tensor, config: ModelConfig, start: torch.Tensor | None = None
+) -> SamplingPlan:
+    """All FPS and ball-query indices of one forward pass.  (B, N, 3) -> SamplingPlan.
+
+    Needs no weights, so a data worker can run it per scan (B = 1) and ``stack_plans``
+    the results. ``start`` (B,) long is the first FPS index at the input level (default 0).
+    """
+    center_idx, group_idx = [], []
+    xyz = points
+    for i, level in enumerate(config.set_abstraction):
+        centers = farthest_point_sample(xyz, level.num_centers, start if i == 0 else None)
+        center_xyz = gather_points(xyz, centers)
+        center_idx.append(centers)
+        group_idx.append(ball_query(xyz, center_xyz, level.radius, level.num_neighbors))
+        xyz = center_xyz
+        if i == 1:
+            seed_xyz = xyz
+    proposal_idx = farthest_point_sample(seed_xyz, config.num_proposals)
+    return SamplingPlan(tuple(center_idx), tuple(group_idx), proposal_idx)
+
+
+def stack_plans(plans: list[SamplingPlan]) -> SamplingPlan:
+    """Per-scan plans (B = 1 each, or any B) -> one plan for their concatenated batch."""
+    return SamplingPlan(
+        center_idx=tuple(
+            torch.cat(level) for level in zip(*(p.center_idx for p in plans), strict=True)
+        ),
+        group_idx=tuple(
+            torch.cat(level) for level in zip(*(p.group_idx for p in plans), strict=True)
+        ),
+        proposal_idx=torch.cat([p.proposal_idx for p in plans]),
+    )
 
 
 class QuadHead(nn.Module):
@@ -178,22 +215,11 @@ class PQTransformer(nn.Module):
         )
         self.heads = nn.ModuleList(QuadHead(config.d_model) for _ in range(config.num_layers))
 
-    @torch.no_grad()
     def plan_sampling(
         self, points: torch.Tensor, start: torch.Tensor | None = None
     ) -> SamplingPlan:
-        """(B, N, 3) -> SamplingPlan. ``start`` (B,) is the first FPS index at the input level."""
-        center_idx, group_idx = [], []
-        xyz = points
-        for i, sa in enumerate(self.set_abstraction):
-            centers, groups = sa.sample(xyz, start if i == 0 else None)
-            center_idx.append(centers)
-            group_idx.append(groups)
-            xyz = gather_points(xyz, centers)
-            if i == 1:
-                seed_xyz = xyz
-        proposal_idx = farthest_point_sample(seed_xyz, self.config.num_proposals)
-        return SamplingPlan(tuple(center_idx), tuple(group_idx), proposal_idx)
+        """(B, N, 3) -> SamplingPlan for this model's config (see ``plan_sampling``)."""
+        return plan_sampling(points, self.config, start)
 
     def forward(self, points: torch.Tensor, plan: SamplingPlan | None = None) -> LayoutOutput:
         """(B, N, 3) float -> LayoutOutput with L + 1 heads of (B, Q, ...) quads.

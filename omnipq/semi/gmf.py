@@ -495,15 +495,29 @@ def refine_quads_from_points(
     return refined.to(quads.dtype)
 
 
-def _select_candidates(points, normals, point_mask, num_candidates, generator):
-    """At most ``num_candidates`` masked points per row, uniformly at random (Sec. IV: 10,000)."""
+def _nearest_candidates(
+    metric: HybridMetric, points, normals, point_mask, num_candidates
+) -> tuple[HybridMetric, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ``num_candidates`` masked points per row with the smallest hybrid metric.
+
+    Why nearest, not a random subset: a wall is a few % of a room's points, and the rest of
+    the room (other walls metres away, floor, furniture) is multi-modal, so a two-gamma fit
+    over the whole scan splits it into "near half" and "far half" (threshold ~4 on real
+    ScanNet walls). Over the nearest points the background is the local clutter a single
+    gamma can describe.
+    """
     if points.shape[1] <= num_candidates:
-        return points, normals, point_mask
-    keys = torch.rand(point_mask.shape, generator=generator, device=points.device)
-    keys = torch.where(point_mask, keys, torch.full_like(keys, 2.0))  # masked-out sort last
-    index = keys.topk(num_candidates, dim=1, largest=False).indices  # (M, K)
+        return metric, points, normals, point_mask
+    score = torch.where(point_mask, metric.total, torch.full_like(metric.total, torch.inf))
+    index = score.topk(num_candidates, dim=1, largest=False).indices  # (M, K)
     gather3 = index[..., None].expand(-1, -1, 3)
-    return points.gather(1, gather3), normals.gather(1, gather3), point_mask.gather(1, index)
+    metric = HybridMetric(*(field.gather(1, index) for field in metric))
+    return (
+        metric,
+        points.gather(1, gather3),
+        normals.gather(1, gather3),
+        point_mask.gather(1, index),
+    )
 
 
 def refine_quads(
@@ -514,25 +528,23 @@ def refine_quads(
     config: SemiConfig,
     generator: torch.Generator | None = None,
 ) -> Refinement:
-    """The whole GMF step for M teacher quads: candidates, metric, fit, filter, re-estimation.
+    """The whole GMF step for M teacher quads: metric, candidates, fit, filter, re-estimation.
 
     Args:
         points: (M, N, 3) scan points per quad (the same scan repeated, or different scans).
         normals: (M, N, 3) unit point normals.
         point_mask: (M, N) bool real points (False = padding); None = all.
         quads: (M, 8) teacher quads.
-        config: ``gmf_num_candidates``, ``gmf_filter`` (mixture | fixed), ``gmf_epsilon``,
-            ``gmf_min_points``, ``gmf_num_size_samples``.
-        generator: candidate sampling and the size quantiles, on the points' device.
+        config: ``gmf_num_candidates`` (the nearest points by the hybrid metric that enter the
+            fit), ``gmf_filter`` (mixture | fixed), ``gmf_epsilon``, ``gmf_min_points``,
+            ``gmf_num_size_samples``.
+        generator: the size quantiles' tau, on the points' device.
     Returns:
         :class:`Refinement`.
     """
     if point_mask is None:
         point_mask = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
     point_mask = point_mask & torch.isfinite(points).all(-1) & torch.isfinite(normals).all(-1)
-    points, normals, point_mask = _select_candidates(
-        points, normals, point_mask, config.gmf_num_candidates, generator
-    )
     # Estimated point normals have no reliable sign; turning each into the quad normal's
     # hemisphere makes Eq. (5) measure orientation (1 - |cos|) and lets Sec. III-B's sum of
     # normals average instead of cancel.
@@ -540,6 +552,9 @@ def refine_quads(
     sign = torch.where((normals * quad_normal).sum(-1, keepdim=True) < 0, -1.0, 1.0)
     normals = normals * sign.to(normals.dtype)
     metric = hybrid_point_quad_metric(points, normals, quads.to(points.dtype))
+    metric, points, normals, point_mask = _nearest_candidates(
+        metric, points, normals, point_mask, config.gmf_num_candidates
+    )
     match config.gmf_filter:
         case "mixture":
             fit = fit_gamma_mixture(metric.total, point_mask)

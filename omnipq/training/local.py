@@ -41,11 +41,12 @@ def _write_line(path: Path, record: dict) -> None:
 
 
 def _evaluate(state: TrainState, data: LocalData, config: JobConfig) -> EvalResult | None:
+    """The layout metric on ``data.val`` of the EMA teacher when there is one (as the Ray
+    trainer does), else of the student."""
     if not data.val:
         return None
-    return evaluate_model(
-        state.student_module, data.val, config.model, config.eval, config.train.batch_size
-    )
+    model = state.teacher if state.teacher is not None else state.student_module
+    return evaluate_model(model, data.val, config.model, config.eval, config.train.batch_size)
 
 
 def _build_refiner(config: JobConfig):
@@ -176,6 +177,7 @@ def train_local(
         "bad_files": [f"{path}: {problem}" for path, problem in data.bad_files],
         "pseudo_labels": totals,
         "device": str(device),
+        "eval_weights": "teacher" if state.teacher is not None else "student",
     }
     if summary["finished"]:
         result = _evaluate(state, data, config)

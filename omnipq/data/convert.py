@@ -1,0 +1,159 @@
+"""``omnipq data convert``: real scans -> the project's ``.npz`` dataset folder.
+
+Formats:
+    scannet     ``--input`` a VoteNet folder (or one ``<id>_vert.npy``); with
+                ``--annotations`` a SceneCAD ``scannet_planes`` folder, scans that have a
+                ``<id>.json`` there get its walls (aligned by their ``_meta.txt``), the rest
+                are written unlabelled.
+    arkit       ``--input`` a point cloud file or folder whose file names start with the
+                ARKit video id (``41069021_3dod_mesh.ply``); ``--annotations`` the release
+                folder holding ``annotations/`` and ``video_to_annotation.csv`` (required).
+    pointcloud  ``--input`` a point cloud file or folder, written unlabelled.
+
+A file that cannot be converted is reported (one warning naming it and why) and skipped;
+the summary counts written, unlabelled and skipped scans.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import re
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from omnipq.data.arkit import annotation_path_for_video, is_stub, load_arkit_scan
+from omnipq.data.pointcloud import POINT_CLOUD_SUFFIXES, load_point_cloud
+from omnipq.data.preprocess import ensure_normals
+from omnipq.data.scan import Scan, ScanError, validate_scan
+from omnipq.data.scannet import load_labelled_votenet_scan, load_votenet_scan, scan_ids_in_folder
+from omnipq.data.store import write_scan
+
+log = logging.getLogger(__name__)
+
+FORMATS = ("scannet", "arkit", "pointcloud")
+
+
+@dataclass
+class ConvertReport:
+    """What a conversion did.
+
+    Fields:
+        written: paths of the written ``.npz`` files.
+        num_unlabelled: how many of them carry no walls.
+        skipped: ``(source, reason)`` of every input that was not converted.
+    """
+
+    written: list[str] = field(default_factory=list)
+    num_unlabelled: int = 0
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+
+    def summary(self) -> str:
+        return (
+            f"converted {len(self.written)} scans ({self.num_unlabelled} unlabelled), "
+            f"skipped {len(self.skipped)}"
+        )
+
+
+def _point_cloud_files(input_path: Path) -> list[Path]:
+    if input_path.is_file():
+        return [input_path]
+    return sorted(p for p in input_path.iterdir() if p.suffix.lower() in POINT_CLOUD_SUFFIXES)
+
+
+def _scannet_scans(
+    input_path: Path, annotations: Path | None
+) -> Iterator[tuple[str, Callable[[], Scan]]]:
+    if input_path.is_file():
+        folder, ids = input_path.parent, [input_path.name.removesuffix("_vert.npy")]
+    else:
+        folder, ids = input_path, scan_ids_in_folder(input_path)
+    for scan_id in ids:
+        if annotations is not None and (annotations / f"{scan_id}.json").is_file():
+            yield scan_id, lambda i=scan_id: load_labelled_votenet_scan(folder, i, annotations)
+        else:
+            yield scan_id, lambda i=scan_id: load_votenet_scan(folder, i)
+
+
+def _arkit_scans(input_path: Path, layouts_dir: Path) -> Iterator[tuple[str, Callable[[], Scan]]]:
+    for path in _point_cloud_files(input_path):
+        match = re.match(r"\d+", path.name)
+        if match is None:
+            yield str(path), _fail(str(path), "file name does not start with an ARKit video id")
+            continue
+        video_id = match.group(0)
+
+        def load(path: Path = path, video_id: str = video_id) -> Scan:
+            try:
+                annotation = annotation_path_for_video(layouts_dir, video_id)
+            except KeyError:
+                raise ScanError(
+                    str(path), f"video {video_id} is not in video_to_annotation.csv"
+                ) from None
+            if not annotation.is_file():
+                raise ScanError(str(annotation), "annotation file missing")
+            if is_stub(annotation):
+                raise ScanError(str(annotation), "empty stub annotation (< 60 bytes)")
+            return load_arkit_scan(path, annotation, scan_id=video_id)
+
+        yield str(path), load
+
+
+def _fail(source: str, problem: str):
+    def load() -> Scan:
+        raise ScanError(source, problem)
+
+    return load
+
+
+def convert_scans(
+    format: str,
+    input_path: str | Path,
+    out: str,
+    annotations: str | Path | None = None,
+    normals: bool = False,
+) -> ConvertReport:
+    """Convert every scan of ``input_path`` into ``out`` (a folder or URL; see module doc)."""
+    if format not in FORMATS:
+        raise ValueError(f"--format {format!r} is not one of {FORMATS}")
+    input_path = Path(input_path)
+    if not input_path.exists():
+        raise FileNotFoundError(f"{input_path}: no such file or folder")
+    annotations = None if annotations is None else Path(annotations)
+    match format:
+        case "scannet":
+            scans = _scannet_scans(input_path, annotations)
+        case "arkit":
+            if annotations is None:
+                raise ValueError("--format arkit needs --annotations (the ARKit layouts folder)")
+            scans = _arkit_scans(input_path, annotations)
+        case _:
+            scans = (
+                (str(p), lambda p=p: load_point_cloud(p)) for p in _point_cloud_files(input_path)
+            )
+    report = ConvertReport()
+    for source, load in scans:
+        try:
+            scan = load()
+            if normals:
+                scan = validate_scan(ensure_normals(scan))
+            report.written.append(write_scan(scan, out))
+        except (ScanError, OSError, ValueError) as error:
+            log.warning("skipping %s: %s", source, error)
+            report.skipped.append((source, str(error)))
+            continue
+        report.num_unlabelled += int(not scan.is_labelled)
+    return report
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    """``omnipq data convert --format F --input PATH --out DIR [--annotations DIR] [--normals]``.
+
+    Returns 0 when at least one scan was written, 1 otherwise.
+    """
+    report = convert_scans(args.format, args.input, args.out, args.annotations, args.normals)
+    print(f"{report.summary()} -> {args.out}")
+    for source, reason in report.skipped:
+        print(f"  skipped {source}: {reason}")
+    return 0 if report.written else 1
