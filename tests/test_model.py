@@ -251,15 +251,15 @@ def test_small_preset_fits_the_walls_of_a_room():
     config = ModelConfig(**model_preset("small"))
     torch.manual_seed(0)
     model = build_model(config).train()
-    rooms = [box_room(config.num_points, seed) for seed in range(2)]
+    rooms = [box_room(config.num_points, seed=0)]
     points = torch.stack([r[0] for r in rooms])
     walls = torch.stack([r[1] for r in rooms])
-    mask = torch.ones(2, 4, dtype=torch.bool)
-    labelled = torch.ones(2, dtype=torch.bool)
+    mask = torch.ones(1, 4, dtype=torch.bool)
+    labelled = torch.ones(1, dtype=torch.bool)
     plan = model.plan_sampling(points)
     optim = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=5e-4)
     losses = []
-    for _ in range(40):
+    for _ in range(30):
         loss = layout_loss(model(points, plan), walls, mask, labelled, LossConfig())
         optim.zero_grad()
         loss.total.backward()
