@@ -111,6 +111,14 @@ class DataConfig:
     unlabelled: str = ""  # empty: the rest of ``train`` (semi) or nothing (supervised)
     labelled_fraction: float = 1.0  # first int(N * p) scans of the sorted train ids
     max_val_scans: int = 0  # 0 = all
+    # FPS over a 50k-point scan costs ~0.5 s here: a seeded random subsample to this many
+    # points, once at load time, makes the per-view FPS ~4x cheaper (0 = off).
+    presample_points: int = 0
+    # 0: fresh FPS views every epoch (the paper). V > 0: V FPS samples per scan, computed once
+    # (and stored under ``view_cache`` when set, shared by every run on the same data), cycled
+    # so that the student and the teacher still see two different samples.
+    num_view_variants: int = 0
+    view_cache: str = ""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -335,6 +343,11 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError("data.labelled_fraction: must be in (0, 1]")
     if config.train.device not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"train.device: {config.train.device!r} is not auto, cpu or cuda")
+    if config.data.num_view_variants == 1 and config.semi.method != "supervised":
+        raise ConfigError(
+            "data.num_view_variants: a teacher needs at least 2 cached views per scan "
+            "(student and teacher see different samples)"
+        )
     if not config.model.set_abstraction:
         raise ConfigError("model.set_abstraction: at least one level is needed")
     if config.model.d_model % config.model.num_heads:

@@ -8,14 +8,22 @@ the batches an uninterrupted one would; the only "data position" is the step.
 from __future__ import annotations
 
 import logging
+import zlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from omnipq.config import JobConfig
 from omnipq.data.batch import collate_scans
-from omnipq.data.preprocess import ensure_normals, prepare_views, sample_scan
+from omnipq.data.preprocess import (
+    ensure_normals,
+    farthest_point_indices,
+    prepare_views,
+    sample_scan,
+    select_points,
+)
 from omnipq.data.scan import Scan
 from omnipq.data.store import read_folder
 from omnipq.training.records import StepInputs
@@ -58,6 +66,68 @@ def strip_walls(scan: Scan) -> Scan:
     return scan if scan.walls is None else scan.with_(walls=None)
 
 
+def scan_key(scan_id: str) -> int:
+    """A stable integer per scan id (seeds that do not depend on the run)."""
+    return zlib.crc32(scan_id.encode())
+
+
+def presample(scan: Scan, num_points: int) -> Scan:
+    """A seeded random subsample to ``num_points`` (no-op when smaller or ``num_points`` is 0).
+
+    Seeded by the scan id alone, so every run on the same data sees the same subsample and
+    cached FPS views stay valid.
+    """
+    if num_points <= 0 or scan.num_points <= num_points:
+        return scan
+    rng = np.random.default_rng(scan_key(scan.scan_id))
+    keep = np.sort(rng.choice(scan.num_points, size=num_points, replace=False))
+    return select_points(scan, keep)
+
+
+class ViewCache:
+    """FPS indices of V fixed samples per scan, in memory and optionally on disk.
+
+    A sample is keyed by (scan id, variant) only, so runs with other seeds or methods on the
+    same (presampled) data reuse it; the folder name carries the sizes it is valid for.
+    """
+
+    def __init__(self, num_variants: int, num_points: int, presample_points: int, folder: str):
+        self.num_variants = num_variants
+        self.num_points = num_points
+        self.folder = Path(folder) / f"views-n{presample_points}-k{num_points}" if folder else None
+        self._memory: dict[tuple[str, int], np.ndarray] = {}
+
+    def indices(self, scan: Scan, variant: int) -> np.ndarray:
+        key = (scan.scan_id, variant)
+        if key in self._memory:
+            return self._memory[key]
+        path = self.folder / f"{scan.scan_id}-v{variant}.npy" if self.folder else None
+        indices = None
+        if path is not None and path.exists():
+            try:
+                indices = np.load(path, allow_pickle=False)
+            except (OSError, ValueError):
+                indices = None  # a torn write: recompute
+            if indices is not None and (
+                indices.shape != (self.num_points,) or indices.max(initial=0) >= scan.num_points
+            ):
+                indices = None
+        if indices is None:
+            seed = int(np.random.SeedSequence([scan_key(scan.scan_id), variant]).generate_state(1)[0])
+            indices = farthest_point_indices(scan.points, self.num_points, seed).astype(np.int32)
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f".{path.name}.{id(indices)}.tmp")
+                with open(tmp, "wb") as handle:
+                    np.save(handle, indices)
+                tmp.replace(path)
+        self._memory[key] = indices
+        return indices
+
+    def view(self, scan: Scan, variant: int) -> Scan:
+        return select_points(scan, self.indices(scan, variant % self.num_variants))
+
+
 def uses_teacher(method: str) -> bool:
     return method in ("qmt", "gmf", "qmt_gmf")
 
@@ -83,6 +153,7 @@ def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
             data.train,
             len(train.scans) - len(with_walls),
         )
+    with_walls = [presample(s, data.presample_points) for s in with_walls]
     labelled, rest = split_labelled(with_walls, data.labelled_fraction)
     if not labelled:
         raise ValueError(
@@ -94,7 +165,10 @@ def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
         if data.unlabelled:
             report = read_folder(data.unlabelled, progress=progress)
             bad += report.errors
-            unlabelled = sorted(report.scans, key=lambda s: s.scan_id)
+            unlabelled = sorted(
+                (presample(s, data.presample_points) for s in report.scans),
+                key=lambda s: s.scan_id,
+            )
         else:
             unlabelled = rest
         unlabelled = [strip_walls(s) for s in unlabelled]
@@ -108,7 +182,8 @@ def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
         report = read_folder(data.val, progress=progress)
         bad += report.errors
         val_scans = sorted(
-            (s for s in report.scans if s.walls is not None), key=lambda s: s.scan_id
+            (presample(s, data.presample_points) for s in report.scans if s.walls is not None),
+            key=lambda s: s.scan_id,
         )
         if data.max_val_scans > 0:
             val_scans = val_scans[: data.max_val_scans]
@@ -144,6 +219,7 @@ class StepInputStream:
         seed: int,
         start_step: int = 0,
         prefetch: bool = True,
+        view_cache: ViewCache | None = None,
     ):
         if not labelled:
             raise ValueError("StepInputStream: no labelled scans")
@@ -157,6 +233,7 @@ class StepInputStream:
         self.with_teacher_view = with_teacher_view
         self.seed = seed
         self.step = start_step
+        self.view_cache = view_cache
         self._pool = ThreadPoolExecutor(max_workers=1) if prefetch else None
         self._pending: Future | None = None
 
@@ -177,6 +254,14 @@ class StepInputStream:
             seed=config.train.seed,
             start_step=start_step,
             prefetch=prefetch,
+            view_cache=ViewCache(
+                config.data.num_view_variants,
+                config.model.num_points,
+                config.data.presample_points,
+                config.data.view_cache,
+            )
+            if config.data.num_view_variants > 0
+            else None,
         )
 
     def _picks(
@@ -192,6 +277,13 @@ class StepInputStream:
         return picks
 
     def _views(self, scan: Scan, epoch: int, index: int, role: int) -> tuple[Scan, Scan | None]:
+        if self.view_cache is not None:
+            # Cycle the cached samples; student and teacher take two different ones.
+            offset = derived_seed(self.seed, role, index) % self.view_cache.num_variants
+            student = self.view_cache.view(scan, 2 * epoch + offset)
+            if not self.with_teacher_view:
+                return student, None
+            return student, self.view_cache.view(scan, 2 * epoch + offset + 1)
         seed = derived_seed(self.seed, role, epoch, index, 7)
         if self.with_teacher_view:
             return prepare_views(scan, self.num_points, seed)

@@ -1,0 +1,54 @@
+"""Presampling and cached FPS views: deterministic, shared across runs, distinct per role."""
+
+import numpy as np
+
+from omnipq.data.preprocess import farthest_point_indices
+from omnipq.data.scan import Scan
+from omnipq.training.data import StepInputStream, ViewCache, presample
+
+
+def _scan(scan_id: str, n: int = 3000, labelled: bool = True) -> Scan:
+    rng = np.random.default_rng(abs(hash(scan_id)) % 2**32)
+    walls = np.array([[0, 0, 1, 1, 0, 0, 2, 2]], np.float32) if labelled else None
+    return Scan(scan_id, rng.uniform(-2, 2, size=(n, 3)).astype(np.float32), walls=walls)
+
+
+def test_presample_is_a_seeded_subset_keyed_by_scan_id():
+    scan = _scan("a")
+    first, second = presample(scan, 1000), presample(scan, 1000)
+    np.testing.assert_array_equal(first.points, second.points)
+    assert first.num_points == 1000
+    # every kept point is one of the original points
+    original = {tuple(p) for p in scan.points}
+    assert all(tuple(p) in original for p in first.points)
+    assert presample(scan, 0) is scan and presample(scan, 10**6) is scan
+
+
+def test_disk_cache_is_reused_and_equals_fresh_fps(tmp_path):
+    scan = _scan("b")
+    cache = ViewCache(3, 256, 0, str(tmp_path))
+    indices = cache.indices(scan, 1)
+    files = list(tmp_path.rglob("*.npy"))
+    assert len(files) == 1
+    # a second cache (another run) reads the file instead of recomputing
+    again = ViewCache(3, 256, 0, str(tmp_path)).indices(scan, 1)
+    np.testing.assert_array_equal(indices, again)
+    # the cached sample is a genuine FPS sample: same set as FPS from its seed
+    seed = int(np.random.SeedSequence([__import__("zlib").crc32(b"b"), 1]).generate_state(1)[0])
+    np.testing.assert_array_equal(np.sort(indices), np.sort(farthest_point_indices(scan.points, 256, seed)))
+
+
+def test_student_and_teacher_views_differ_with_cache(tmp_path):
+    labelled = [_scan(f"l{i}") for i in range(3)]
+    unlabelled = [_scan(f"u{i}", labelled=False) for i in range(3)]
+    stream = StepInputStream(
+        labelled, unlabelled, num_points=256, batch_size=2, num_unlabelled=2,
+        with_teacher_view=True, seed=0, prefetch=False,
+        view_cache=ViewCache(4, 256, 0, str(tmp_path)),
+    )
+    inputs = stream.batch_at(0)
+    assert inputs.student_view.scan_ids == inputs.teacher_view.scan_ids
+    for b in range(inputs.student_view.size):
+        assert not np.array_equal(inputs.student_view.points[b].numpy(), inputs.teacher_view.points[b].numpy())
+    # a pure function of the step
+    np.testing.assert_array_equal(stream.batch_at(3).student_view.points, stream.batch_at(3).student_view.points)
