@@ -186,6 +186,10 @@ class TrainConfig:
     seed: int = 0
     num_threads: int = 0  # 0: torch default
     device: str = "auto"  # auto | cpu | cuda
+    # Start from the student weights of this checkpoint (teacher = the same weights), with a
+    # fresh optimizer and schedule: the released Omni-PQ recipe starts semi-supervised
+    # training from a supervised checkpoint. Empty: random initialisation.
+    init_checkpoint: str = ""
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,11 @@
 """The resumable experiment grid of the paper's Tables 1-5, on the embedded benchmark.
 
-A *cell* is one training run (setting x method x label fraction x seed). Each
+A *cell* is one training run (setting x method x label fraction x seed). As in
+the released Omni-PQ recipe, every method starts from one supervised checkpoint
+per (fraction, seed) (the ``pretrain`` cell, ``pretrain_steps`` steps on the
+labelled scans), then trains ``num_steps`` more steps; the supervised baseline
+is the same continuation without unlabelled data, so all methods see the same
+number of labelled steps. Each
 finished cell is stored as ``<out>/<cell>/result.json`` with its full config and
 its final validation metrics; a rerun skips finished cells, so the grid can be
 computed in several sittings (``--max-hours`` bounds one sitting).
@@ -46,6 +51,7 @@ class GridSpec:
 
     base_job: str
     num_steps: int
+    pretrain_steps: int
     seeds: tuple[int, ...]
     fractions: tuple[float, ...]
     methods: tuple[str, ...]
@@ -63,7 +69,7 @@ class GridSpec:
 
 @dataclass(frozen=True)
 class Cell:
-    setting: str  # semi | omni | ablation
+    setting: str  # semi | omni | ablation | pretrain
     method: str
     fraction: float
     seed: int
@@ -74,6 +80,11 @@ class Cell:
         label = self.variant or self.method
         return f"{self.setting}-{label}-p{self.fraction:g}-s{self.seed}"
 
+    @property
+    def pretrain(self) -> Cell:
+        """The supervised run this cell starts from (omni shares the 100 % one)."""
+        return Cell("pretrain", "supervised", self.fraction, self.seed)
+
 
 def load_grid(path: str | Path) -> GridSpec:
     values = tomllib.loads(Path(path).read_text())
@@ -81,6 +92,7 @@ def load_grid(path: str | Path) -> GridSpec:
     return GridSpec(
         base_job=grid["base_job"],
         num_steps=int(grid["num_steps"]),
+        pretrain_steps=int(grid.get("pretrain_steps", 0)),
         seeds=tuple(grid.get("seeds", [0, 1, 2])),
         fractions=tuple(float(f) for f in grid.get("fractions", [0.1])),
         methods=tuple(grid.get("methods", METHODS)),
@@ -98,7 +110,17 @@ def load_grid(path: str | Path) -> GridSpec:
 
 
 def grid_cells(spec: GridSpec) -> list[Cell]:
-    """The cells in the order they should be computed: the 10 % row and omni first."""
+    """The cells in the order they should be computed: the 10 % row and omni first, each
+    preceded by the pretrain cell it starts from."""
+    ordered: list[Cell] = []
+    for cell in _method_cells(spec):
+        if spec.pretrain_steps > 0 and cell.pretrain not in ordered:
+            ordered.append(cell.pretrain)
+        ordered.append(cell)
+    return ordered
+
+
+def _method_cells(spec: GridSpec) -> list[Cell]:
     priority = sorted(spec.fractions, key=lambda f: (abs(f - 0.1) > 1e-9, f))
     cells: list[Cell] = []
     for fraction in priority[:1]:
@@ -158,11 +180,16 @@ def cell_overrides(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Pat
             "val": folders["scannet_val"],
             "labelled_fraction": cell.fraction,
         }
+    train = {"seed": cell.seed, "num_steps": spec.num_steps}
+    if cell.setting == "pretrain":
+        train["num_steps"] = spec.pretrain_steps
+    elif spec.pretrain_steps > 0:
+        train["init_checkpoint"] = str(out / cell.pretrain.name / "checkpoint.pt")
     overrides = {
         "run": {"name": cell.name, "out_dir": str(out)},
         "data": data,
         "semi": {"method": cell.method},
-        "train": {"seed": cell.seed, "num_steps": spec.num_steps},
+        "train": train,
     }
     overrides = merge_dicts(overrides, spec.overrides)
     if cell.variant:
@@ -212,12 +239,15 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
             table["fractions"].setdefault(key, {}).setdefault(r["method"], []).append(final_f1(r))
             strict = table["strict"]["fractions"].setdefault(key, {})
             strict.setdefault(r["method"], []).append(final_f1(r, "strict_f1"))
+        elif r["setting"] == "pretrain":
+            continue
         elif r["setting"] == "omni":
             name = "labelled_only" if r["method"] == "supervised" else r["method"]
             table["omni"].setdefault(name, []).append(final_f1(r))
         else:
             table["ablations"].setdefault(r["variant"], []).append(final_f1(r))
     table["num_steps"] = spec.num_steps
+    table["pretrain_steps"] = spec.pretrain_steps
     return table
 
 
@@ -232,7 +262,8 @@ def _cell_text(values: list[float]) -> str:
 def markdown_tables(table: dict, spec: GridSpec) -> str:
     lines = [
         f"F1 (%) under the standard protocol on the held-out val split; median over seeds ± half "
-        f"the range; {spec.num_steps} steps per run.",
+        f"the range; {spec.pretrain_steps} supervised pretraining steps, then {spec.num_steps} "
+        "steps per method.",
         "",
         "| labelled | " + " | ".join(spec.methods) + " |",
         "|---|" + "---|" * len(spec.methods),

@@ -162,3 +162,19 @@ def test_load_model_for_inference(tmp_path):
     _assert_state_dicts_equal(model.state_dict(), state.student.state_dict())
     teacher, _ = load_model_for_inference(path, "cpu", weights="teacher")
     _assert_state_dicts_equal(teacher.state_dict(), state.teacher.state_dict())
+
+
+def test_initialize_from_checkpoint_copies_student_into_student_and_teacher(tmp_path):
+    from omnipq.training.checkpoint import initialize_from_checkpoint
+
+    supervised = build_train_state(tiny_config("supervised"), "cpu")
+    _perturb(supervised)
+    path = tmp_path / "supervised.pt"
+    save_checkpoint(path, supervised)
+    semi = build_train_state(tiny_config("qmt_gmf"), "cpu")
+    initialize_from_checkpoint(path, semi)
+    _assert_state_dicts_equal(semi.student_module.state_dict(), supervised.student_module.state_dict())
+    _assert_state_dicts_equal(semi.teacher.state_dict(), supervised.student_module.state_dict())
+    assert semi.step == 0  # a new run: fresh optimizer and schedule
+    with pytest.raises(CheckpointError, match="d_model"):
+        initialize_from_checkpoint(path, build_train_state(tiny_config("qmt", d_model=16), "cpu"))

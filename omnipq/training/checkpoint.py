@@ -169,3 +169,25 @@ def load_model_for_inference(
     _load_module(path, model, payload[weights], weights)
     model.eval()
     return model, config
+
+
+def initialize_from_checkpoint(path: str | Path, state: TrainState, weights: str = "student") -> None:
+    """Copy the ``weights`` (student or teacher) of a finished run into a fresh state's student
+    and teacher; the optimizer, schedule and step stay new (``train.init_checkpoint``).
+
+    Raises:
+        CheckpointError when the file is unreadable or was written for another model config.
+    """
+    path = Path(path)
+    device = next(state.student_module.parameters()).device
+    payload = read_checkpoint(path, map_location=device)
+    diffs = _config_differences(
+        {"model": payload.get("config", {}).get("model", {})},
+        {"model": config_to_dict(state.config)["model"]},
+    )
+    if diffs:
+        raise CheckpointError(path, "written for another model config: " + "; ".join(diffs))
+    source = payload["teacher"] if weights == "teacher" and payload["teacher"] is not None else payload["student"]
+    _load_module(path, state.student_module, source, "student")
+    if state.teacher is not None:
+        _load_module(path, state.teacher, source, "teacher")

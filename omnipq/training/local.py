@@ -17,7 +17,11 @@ import torch
 
 from omnipq.config import ConfigError, JobConfig, load_config
 from omnipq.monitoring.sink import MetricsSink, NullSink
-from omnipq.training.checkpoint import load_checkpoint, save_checkpoint
+from omnipq.training.checkpoint import (
+    initialize_from_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from omnipq.training.data import LocalData, StepInputStream, load_local_data, uses_gmf
 from omnipq.training.predict import evaluate_model
 from omnipq.training.records import EvalResult
@@ -91,8 +95,12 @@ def train_local(
         load_checkpoint(checkpoint_path, state)
         resumed_from = state.step
         log.info("resumed %s at step %d", checkpoint_path, state.step)
-    elif metrics_path.exists():
-        metrics_path.unlink()
+    else:
+        if metrics_path.exists():
+            metrics_path.unlink()
+        if train.init_checkpoint:
+            initialize_from_checkpoint(train.init_checkpoint, state)
+            log.info("initialised from %s", train.init_checkpoint)
     refiner, bank = _build_refiner(config)
     stream = StepInputStream.from_config(data, config, start_step=state.step)
 
