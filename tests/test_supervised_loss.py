@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -169,3 +171,23 @@ def test_unlabelled_scans_contribute_nothing():
     assert all(t.item() == 0 for t in none)
     none.total.backward()  # still a graph, with zero (not NaN) gradients
     assert torch.equal(hs[0].center.grad, torch.zeros_like(hs[0].center))
+
+
+def test_seed_to_wall_distance_matches_dense_rectangle_sampling():
+    from omnipq.losses.supervised import seed_to_wall_distance
+
+    rng = np.random.default_rng(3)
+    angle = rng.uniform(0, 2 * np.pi, size=3)
+    walls = np.stack(
+        [rng.uniform(-2, 2, 3), rng.uniform(-2, 2, 3), rng.uniform(0.5, 1.5, 3),
+         np.cos(angle), np.sin(angle), np.zeros(3), rng.uniform(1, 4, 3), rng.uniform(2, 3, 3)], 1
+    )
+    points = rng.uniform(-3, 3, size=(50, 3))
+    got = seed_to_wall_distance(torch.tensor(points)[None], torch.tensor(walls)[None])[0].numpy()
+    # Independent reference: the closest of a dense grid of points on each rectangle.
+    u, v = np.meshgrid(np.linspace(-0.5, 0.5, 201), np.linspace(-0.5, 0.5, 201))
+    for g, (cx, cy, cz, nx, ny, _, w, h) in enumerate(walls):
+        tangent = np.array([ny, -nx, 0.0])
+        grid = np.array([cx, cy, cz]) + (u.ravel() * w)[:, None] * tangent + (v.ravel() * h)[:, None] * np.array([0, 0, 1.0])
+        reference = np.linalg.norm(points[:, None, :] - grid[None], axis=-1).min(1)
+        np.testing.assert_allclose(got[:, g], reference, atol=max(w, h) / 200)

@@ -56,13 +56,20 @@ def assign_targets(
     labelled: torch.Tensor,
     config: LossConfig,
 ) -> Assignment:
-    """Assign each proposal seed to its nearest GT wall centre (3D), no Hungarian matching.
+    """Assign each proposal seed to its nearest GT wall, no Hungarian matching.
+
+    ``config.assignment``: ``center`` (the reference) measures the distance to the GT wall
+    centre; ``surface`` to the GT wall rectangle, so every seed lying on a wall is a
+    positive for it (many more positives per wall: it learns in far fewer steps).
 
     (B, Q, 3), (B, G, 8), (B, G) bool, (B,) bool -> Assignment. Unlabelled scans get
     neither positives nor negatives; in between the two radii is ignored.
     """
     with torch.no_grad():
-        distance = torch.cdist(proposal_xyz.float(), walls[..., :3].float())  # (B, Q, G)
+        if config.assignment == "surface":
+            distance = seed_to_wall_distance(proposal_xyz.float(), walls.float())
+        else:
+            distance = torch.cdist(proposal_xyz.float(), walls[..., :3].float())  # (B, Q, G)
         distance = distance.masked_fill(~wall_mask[:, None, :], float("inf"))
         nearest, index = distance.min(dim=-1)  # (B, Q)
         use = labelled.bool()[:, None]
@@ -70,6 +77,21 @@ def assign_targets(
         negative = (nearest > config.negative_radius) & use
     target = torch.gather(walls, 1, index.unsqueeze(-1).expand(-1, -1, walls.shape[-1]))
     return Assignment(target=target, positive=positive, negative=negative, distance=nearest)
+
+
+def seed_to_wall_distance(points: torch.Tensor, walls: torch.Tensor) -> torch.Tensor:
+    """Euclidean distance from points to wall rectangles.  (B, Q, 3), (B, G, 8) -> (B, Q, G).
+
+    The rectangle has centre c, unit normal n, tangent t = (n_y, -n_x, 0) and half sizes
+    (w/2, h/2): d^2 = ((p - c).n)^2 + relu(|(p - c).t| - w/2)^2 + relu(|(p - c)_z| - h/2)^2.
+    """
+    offset = points[:, :, None, :] - walls[:, None, :, 0:3]  # (B, Q, G, 3)
+    normal = walls[:, None, :, 3:6]
+    tangent = torch.stack([normal[..., 1], -normal[..., 0], torch.zeros_like(normal[..., 0])], -1)
+    across = (offset * normal).sum(-1)
+    along = (offset * tangent).sum(-1).abs() - walls[:, None, :, 6] / 2
+    up = offset[..., 2].abs() - walls[:, None, :, 7] / 2
+    return torch.sqrt(across**2 + along.clamp(min=0) ** 2 + up.clamp(min=0) ** 2)
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
