@@ -139,7 +139,8 @@ class LossConfig:
     """The reference supervised layout loss."""
 
     # center: the reference rule (seed within positive_radius of a GT wall centre);
-    # surface: seed within positive_radius of a GT wall rectangle (see losses.supervised).
+    # center_xy: the same in the horizontal plane; surface: seed within positive_radius of a
+    # GT wall rectangle (see losses.supervised).
     assignment: str = "center"
     positive_radius: float = 0.3
     negative_radius: float = 0.6
@@ -344,8 +345,10 @@ def validate_config(config: JobConfig) -> None:
     methods = ("supervised", "qmt", "gmf", "qmt_gmf")
     if config.semi.method not in methods:
         raise ConfigError(f"semi.method: {config.semi.method!r} is not one of {methods}")
-    if config.loss.assignment not in ("center", "surface"):
-        raise ConfigError(f"loss.assignment: {config.loss.assignment!r} is not 'center' or 'surface'")
+    if config.loss.assignment not in ("center", "center_xy", "surface"):
+        raise ConfigError(
+            f"loss.assignment: {config.loss.assignment!r} is not center, center_xy or surface"
+        )
     if config.loss.negative_radius < config.loss.positive_radius:
         raise ConfigError("loss.negative_radius must be at least loss.positive_radius")
     if config.semi.gmf_filter not in ("mixture", "fixed"):

@@ -123,9 +123,10 @@ def grid_cells(spec: GridSpec) -> list[Cell]:
 def _method_cells(spec: GridSpec) -> list[Cell]:
     priority = sorted(spec.fractions, key=lambda f: (abs(f - 0.1) > 1e-9, f))
     cells: list[Cell] = []
-    for fraction in priority[:1]:
-        cells += [Cell("semi", m, fraction, s) for s in spec.seeds for m in spec.methods]
-    cells += [Cell("omni", m, 1.0, s) for s in spec.seeds for m in spec.omni_methods]
+    # Seed by seed, so that one sitting already gives a complete first row and omni row.
+    for seed in spec.seeds:
+        cells += [Cell("semi", m, priority[0], seed) for m in spec.methods]
+        cells += [Cell("omni", m, 1.0, seed) for m in spec.omni_methods]
     for fraction in priority[1:]:
         cells += [Cell("semi", m, fraction, s) for s in spec.seeds for m in spec.methods]
     for name in spec.ablations:

@@ -121,7 +121,8 @@ def connect_ray(config: JobConfig) -> None:
         kwargs = {}
         if config.ray.object_store_memory_mb:
             kwargs["object_store_memory"] = config.ray.object_store_memory_mb * 2**20
-        ray.init(**kwargs)
+        # "local": a fresh cluster, never a stale one recorded in /tmp/ray.
+        ray.init(address="local", **kwargs)
 
 
 def main(argv: list[str] | None = None) -> int:

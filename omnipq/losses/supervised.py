@@ -68,6 +68,8 @@ def assign_targets(
     with torch.no_grad():
         if config.assignment == "surface":
             distance = seed_to_wall_distance(proposal_xyz.float(), walls.float())
+        elif config.assignment == "center_xy":
+            distance = torch.cdist(proposal_xyz[..., :2].float(), walls[..., :2].float())
         else:
             distance = torch.cdist(proposal_xyz.float(), walls[..., :3].float())  # (B, Q, G)
         distance = distance.masked_fill(~wall_mask[:, None, :], float("inf"))
