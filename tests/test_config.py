@@ -50,9 +50,13 @@ def test_round_trip_through_plain_values():
 def test_every_job_file_loads(tmp_path):
     from pathlib import Path
 
+    from omnipq.job import load_job
+
     jobs = sorted((Path(__file__).resolve().parents[1] / "jobs").glob("*.toml"))
+    assert len(jobs) >= 4
     for job in jobs:
-        assert isinstance(load_config(job), JobConfig)
+        # load_job also reads the [synthesize] table of the Ray jobs
+        assert isinstance(load_job(str(job), [])[0], JobConfig)
 
 
 def test_bad_toml_names_the_file(tmp_path):

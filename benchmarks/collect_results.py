@@ -1,0 +1,48 @@
+"""Assemble benchmarks/RESULTS.md from the per-benchmark tables in benchmarks/results/.
+
+Each benchmark writes its own table (with its command, date and machine) to
+``benchmarks/results/<name>.md``; this script only concatenates them in a fixed
+order under a short header, plus the notes in ``benchmarks/results/notes/``.
+
+    .venv/bin/python benchmarks/collect_results.py
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+SECTIONS = [
+    ("semi", "Semi- and omni-supervised experiments (Tables 1-5 in shape)"),
+    ("demo", "The demo run and supervised learning curve"),
+    ("model", "Model: inference, FLOPs, FPS and ball query, training throughput"),
+    ("train_step", "Train step by method (local mode)"),
+    ("gmf", "Gamma Mixture Filtering: batched fit vs per-quad scipy"),
+    ("ray", "Ray service: Data streaming, DDP scaling, GMF pool"),
+    ("synth", "Synthetic generator speed and statistics"),
+    ("fps", "Farthest point sampling (preprocessing)"),
+    ("metric", "Metric and store speed"),
+]
+
+HEADER = """# omnipq benchmark results
+
+Every table below was produced by the command printed with it, on the machine it
+names (the development machine: 2 CPU cores, 24 GB, no GPU, shared with other
+work, so absolute times are noisy; ratios were measured side by side in one run).
+Regenerate this file with `.venv/bin/python benchmarks/collect_results.py`.
+"""
+
+
+def main() -> None:
+    parts = [HEADER]
+    for name, title in SECTIONS:
+        path = HERE / "results" / f"{name}.md"
+        if not path.exists():
+            continue
+        parts.append(f"\n## {title}\n\n{path.read_text().strip()}\n")
+    (HERE / "RESULTS.md").write_text("\n".join(parts))
+    print(f"wrote {HERE / 'RESULTS.md'}")
+
+
+if __name__ == "__main__":
+    main()
