@@ -21,8 +21,10 @@ Settings:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import statistics
 import time
 import tomllib
@@ -321,6 +323,34 @@ def write_summary(out: Path, spec: GridSpec, results_dir: Path) -> dict:
     return table
 
 
+def selected_cells(spec: GridSpec, only: str | None) -> list[Cell]:
+    """The grid's cells whose name contains ``only``, with the pretrain cells they need."""
+    cells = grid_cells(spec)
+    if not only:
+        return cells
+    wanted = {c for c in cells if only in c.name}
+    wanted |= {c.pretrain for c in wanted if c.setting != "pretrain" and spec.pretrain_steps > 0}
+    return [c for c in cells if c in wanted]
+
+
+@contextlib.contextmanager
+def cell_lock(folder: Path):
+    """An exclusive lock file, so two sittings never train the same cell at once."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "running.lock"
+    try:
+        handle = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        yield False
+        return
+    try:
+        os.write(handle, f"{os.getpid()}\n".encode())
+        os.close(handle)
+        yield True
+    finally:
+        path.unlink(missing_ok=True)
+
+
 def run_experiment(args) -> int:
     spec = load_grid(args.grid)
     out = Path(args.out)
@@ -329,17 +359,23 @@ def run_experiment(args) -> int:
     if not args.summarize:
         folders = ensure_datasets(spec)
         deadline = time.time() + args.max_hours * 3600
-        for cell in grid_cells(spec):
-            if args.only and args.only not in cell.name:
-                continue
+        for cell in selected_cells(spec, args.only):
             if (out / cell.name / "result.json").exists():
                 log.info("skip %s (finished)", cell.name)
                 continue
             if time.time() > deadline:
                 log.info("time budget of this sitting is spent; rerun to continue")
                 break
-            log.info("cell %s", cell.name)
-            result = run_cell(cell, spec, folders, out)
+            if cell.setting != "pretrain" and spec.pretrain_steps > 0:
+                if not (out / cell.pretrain.name / "result.json").exists():
+                    log.info("skip %s (its pretrain cell is not finished)", cell.name)
+                    continue
+            with cell_lock(out / cell.name) as acquired:
+                if not acquired:
+                    log.info("skip %s (another sitting is running it)", cell.name)
+                    continue
+                log.info("cell %s", cell.name)
+                result = run_cell(cell, spec, folders, out)
             log.info("cell %s: F1 %.3f", cell.name, final_f1(result))
             write_summary(out, spec, results_dir)
     table = write_summary(out, spec, results_dir)

@@ -1,0 +1,101 @@
+"""The experiment grid: cell order and dependencies, locks, resumability, the tables."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from omnipq.experiments import (
+    Cell,
+    cell_lock,
+    cell_overrides,
+    dataset_folders,
+    grid_cells,
+    load_grid,
+    selected_cells,
+    summarize,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_method_cell_follows_its_pretrain_cell():
+    spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
+    cells = grid_cells(spec)
+    names = [c.name for c in cells]
+    assert len(names) == len(set(names))
+    for i, cell in enumerate(cells):
+        if cell.setting != "pretrain":
+            assert names.index(cell.pretrain.name) < i
+    # the 10 % row and the omni row of the first seed come first
+    first = [c for c in cells[:8] if c.setting != "pretrain"]
+    assert {(c.setting, c.fraction, c.seed) for c in first} == {("semi", 0.1, 0), ("omni", 1.0, 0)}
+
+
+def test_overrides_select_data_and_start_point(tmp_path):
+    spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
+    folders = dataset_folders(spec)
+    semi = cell_overrides(Cell("semi", "qmt_gmf", 0.1, 2), spec, folders, tmp_path)
+    assert semi["data"]["labelled_fraction"] == 0.1 and semi["data"]["unlabelled"] == ""
+    assert semi["train"]["init_checkpoint"].endswith("pretrain-supervised-p0.1-s2/checkpoint.pt")
+    omni = cell_overrides(Cell("omni", "qmt_gmf", 1.0, 0), spec, folders, tmp_path)
+    assert omni["data"]["unlabelled"] == folders["arkit_train"]
+    assert omni["data"]["val"] == folders["arkit_val"]
+    baseline = cell_overrides(Cell("omni", "supervised", 1.0, 0), spec, folders, tmp_path)
+    assert baseline["data"]["unlabelled"] == ""  # labelled domain only
+    pretrain = cell_overrides(Cell("pretrain", "supervised", 0.1, 0), spec, folders, tmp_path)
+    assert pretrain["train"]["num_steps"] == spec.pretrain_steps and "init_checkpoint" not in pretrain["train"]
+
+
+def test_only_keeps_the_pretrain_cells_it_needs():
+    spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
+    cells = selected_cells(spec, "omni-")
+    assert {c.setting for c in cells} == {"omni", "pretrain"}
+    assert all(c.fraction == 1.0 for c in cells)
+
+
+def test_lock_is_exclusive(tmp_path):
+    with cell_lock(tmp_path / "cell") as first:
+        with cell_lock(tmp_path / "cell") as second:
+            assert first and not second
+    with cell_lock(tmp_path / "cell") as again:
+        assert again
+
+
+def test_summary_groups_f1_by_row_and_method():
+    spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
+
+    def result(setting, method, fraction, seed, f1, variant=""):
+        return {"setting": setting, "method": method, "fraction": fraction, "seed": seed,
+                "variant": variant, "summary": {"final_eval": {"f1": f1, "strict_f1": f1 / 2}}}
+
+    table = summarize(
+        [result("semi", "supervised", 0.1, 0, 0.2), result("semi", "supervised", 0.1, 1, 0.3),
+         result("semi", "qmt_gmf", 0.1, 0, 0.4), result("pretrain", "supervised", 0.1, 0, 0.1),
+         result("omni", "supervised", 1.0, 0, 0.1), result("omni", "qmt_gmf", 1.0, 0, 0.2)],
+        spec,
+    )
+    assert table["fractions"]["0.1"] == {"supervised": [0.2, 0.3], "qmt_gmf": [0.4]}
+    assert table["omni"] == {"labelled_only": [0.1], "qmt_gmf": [0.2]}
+    json.dumps(table)
+
+
+@pytest.mark.slow
+def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch):
+    import argparse
+
+    from omnipq.experiments import run_experiment
+
+    monkeypatch.chdir(tmp_path)
+    grid = ROOT / "benchmarks/grids/smoke.toml"
+    (tmp_path / "jobs").mkdir()
+    (tmp_path / "jobs/experiment.toml").write_text((ROOT / "jobs/experiment.toml").read_text())
+    args = argparse.Namespace(grid=str(grid), out="cells", only=None, max_hours=1.0, summarize=False)
+    assert run_experiment(args) == 0
+    results = sorted((tmp_path / "cells").glob("*/result.json"))
+    assert len(results) == len(grid_cells(load_grid(grid)))
+    stamps = [p.stat().st_mtime for p in results]
+    assert run_experiment(args) == 0  # finished cells are skipped
+    assert [p.stat().st_mtime for p in results] == stamps
+    table = json.loads((tmp_path / "semi.json").read_text())
+    assert set(table["fractions"]["0.5"]) == {"supervised", "qmt_gmf"}
