@@ -194,6 +194,8 @@ class TrainConfig:
     # fresh optimizer and schedule: the released Omni-PQ recipe starts semi-supervised
     # training from a supervised checkpoint. Empty: random initialisation.
     init_checkpoint: str = ""
+    # Local mode: serve Prometheus metrics on 127.0.0.1:<port> while training (0: off).
+    metrics_port: int = 0
 
 
 @dataclass(frozen=True)

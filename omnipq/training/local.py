@@ -77,6 +77,11 @@ def train_local(
         max_steps_this_run: stop (with a checkpoint, as if interrupted) after this many
             steps; None runs to ``train.num_steps``.
     """
+    if sink is None and config.train.metrics_port > 0:
+        from omnipq.monitoring.prometheus import PrometheusSink
+
+        sink = PrometheusSink(port=config.train.metrics_port)
+        log.info("Prometheus metrics on http://127.0.0.1:%d/metrics", config.train.metrics_port)
     sink = sink or NullSink()
     train = config.train
     seed_everything(train.seed)
