@@ -101,16 +101,14 @@ def _count_worker(loop_config: dict) -> None:
     from omnipq.distributed.data import CyclingShard
 
     shard = CyclingShard(ray.train.get_dataset_shard("labelled"), loop_config["batch_size"], True)
+    shard.next()  # pipeline start-up (task launch, first read) is not throughput
     start = time.perf_counter()
     count = 0
-    while shard.epoch == 0:
-        try:
-            student, _ = shard.next()
-        except RuntimeError:
+    while True:
+        student, _ = shard.next()
+        if shard.epoch > 0:  # the next pass began: the first one is complete
             break
         count += student.size
-        if shard.epoch > 0:
-            break
     seconds = time.perf_counter() - start
     # Train keeps metrics only when they come with a checkpoint.
     with tempfile.TemporaryDirectory() as folder:
@@ -154,7 +152,7 @@ def bench_data(config, paths: list[str]) -> list[tuple[str, float, float]]:
 def bench_train(config) -> list[tuple[str, float, float]]:
     from omnipq.distributed.trainer import run_training
 
-    rows, per_worker = [], {}
+    rows, per_worker = [], {}  # workers -> (steps/s with data wait, compute-only steps/s)
     for workers in (1, 2):
         c = replace(
             config,
@@ -163,12 +161,24 @@ def bench_train(config) -> list[tuple[str, float, float]]:
         )
         summary = run_training(c, evaluate=False)
         totals = summary.metrics["totals"]
-        per_worker[workers] = totals["steps"] / (totals["step_s"] + totals["data_wait_s"])
+        per_worker[workers] = (
+            totals["steps"] / (totals["step_s"] + totals["data_wait_s"]),
+            totals["steps"] / totals["step_s"],
+        )
+    for workers in (1, 2):
+        wall, compute = per_worker[workers]
         rows.append(
             (
-                f"train steps/s per worker, {workers} worker(s)",
-                per_worker[workers],
-                per_worker[workers] / per_worker[1],
+                f"train steps/s per worker (with data wait), {workers} worker(s)",
+                wall,
+                wall / per_worker[1][0],
+            )
+        )
+        rows.append(
+            (
+                f"train steps/s per worker (compute only), {workers} worker(s)",
+                compute,
+                compute / per_worker[1][1],
             )
         )
     return rows

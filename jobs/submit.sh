@@ -19,7 +19,7 @@ ID="omnipq-$(basename "$JOB" .toml)-$(date +%s)-$$"
 "$RAY" job logs --address "$RAY_ADDRESS" --follow "$ID" || true
 STATUS=$("$RAY" job status --address "$RAY_ADDRESS" "$ID" 2>&1 | tail -n 5)
 echo "$STATUS"
-if echo "$STATUS" | grep -q "SUCCEEDED"; then
+if echo "$STATUS" | grep -qiE "SUCCEEDED|succeeded"; then
   exit 0
 fi
 echo "job $ID did not succeed" >&2

@@ -44,7 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     data = commands.add_parser("data", help="generate, convert and inspect scan datasets")
     data_commands = data.add_subparsers(dest="data_command", required=True, metavar="DATA_COMMAND")
-    synth = data_commands.add_parser("synth", help="generate synthetic rooms with exact wall labels")
+    synth = data_commands.add_parser(
+        "synth", help="generate synthetic rooms with exact wall labels"
+    )
     synth.add_argument("--domain", choices=["scannet", "arkit"], required=True)
     synth.add_argument("--num-scans", type=int, required=True)
     synth.add_argument("--seed", type=int, default=0)
@@ -67,7 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--config", required=True, help="job TOML file (see jobs/)")
     train.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     train.add_argument(
-        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
         help="override a config value (TOML literal), e.g. --set train.num_steps=50",
     )
     train.set_defaults(run=_handler("omnipq.training.local:run_train"))

@@ -7,11 +7,12 @@ section. Unknown keys and wrongly typed values are errors that name the key.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import tomllib
 
 
 class ConfigError(ValueError):
@@ -258,7 +259,9 @@ def _coerce(value, annotation, where: str):
             return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
-        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(
+            _coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
+        )
     if origin in (typing.Union, types.UnionType):
         raise ConfigError(f"{where}: union types are not supported in the config tree")
     if annotation is float:
@@ -285,7 +288,9 @@ def _build(cls, values: dict, where: str):
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
-        raise ConfigError(f"{where or 'top level'}: unknown key(s) {unknown}; known: {sorted(names)}")
+        raise ConfigError(
+            f"{where or 'top level'}: unknown key(s) {unknown}; known: {sorted(names)}"
+        )
     values = dict(values)
     if cls is ModelConfig:
         values = {**model_preset(values.get("preset", "small")), **values}
@@ -317,6 +322,28 @@ def load_config(path: str | Path, overrides: dict | None = None) -> JobConfig:
         return config_from_dict(values)
     except ConfigError as error:
         raise ConfigError(f"{path}: {error}") from None
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["train.num_steps=50", "run.name=x"]`` -> nested dict; values are TOML literals
+    (a value that is not valid TOML is taken as a plain string)."""
+    overrides: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            value = tomllib.loads(f"value = {text.strip()}")["value"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        node = overrides
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: {part} is set twice")
+        node[parts[-1]] = value
+    return overrides
 
 
 def merge_dicts(base: dict, override: dict) -> dict:
@@ -354,7 +381,9 @@ def validate_config(config: JobConfig) -> None:
     if config.loss.negative_radius < config.loss.positive_radius:
         raise ConfigError("loss.negative_radius must be at least loss.positive_radius")
     if config.semi.gmf_filter not in ("mixture", "fixed"):
-        raise ConfigError(f"semi.gmf_filter: {config.semi.gmf_filter!r} is not 'mixture' or 'fixed'")
+        raise ConfigError(
+            f"semi.gmf_filter: {config.semi.gmf_filter!r} is not 'mixture' or 'fixed'"
+        )
     if not 0.0 < config.data.labelled_fraction <= 1.0:
         raise ConfigError("data.labelled_fraction: must be in (0, 1]")
     if config.train.device not in ("auto", "cpu", "cuda"):

@@ -27,9 +27,10 @@ import logging
 import os
 import statistics
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import tomllib
 
 from omnipq.config import config_to_dict, load_config, merge_dicts
 
@@ -274,10 +275,16 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
     for key in sorted(table["fractions"], key=float):
         row = table["fractions"][key]
         lines.append(
-            f"| {float(key) * 100:g} % | " + " | ".join(_cell_text(row.get(m, [])) for m in spec.methods) + " |"
+            f"| {float(key) * 100:g} % | "
+            + " | ".join(_cell_text(row.get(m, [])) for m in spec.methods)
+            + " |"
         )
     if table["omni"]:
-        lines += ["", "Omni-supervised (labelled scannet-like, unlabelled arkit-like, test arkit-like):", ""]
+        lines += [
+            "",
+            "Omni-supervised (labelled scannet-like, unlabelled arkit-like, test arkit-like):",
+            "",
+        ]
         lines += ["| method | F1 |", "|---|---|"]
         lines += [f"| {k} | {_cell_text(v)} |" for k, v in table["omni"].items()]
     if table["ablations"]:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import tomllib
 
-from omnipq.config import ConfigError, JobConfig, config_from_dict, merge_dicts
+from omnipq.config import ConfigError, JobConfig, config_from_dict, merge_dicts, parse_overrides
 
 log = logging.getLogger("omnipq.job")
 
@@ -38,24 +38,6 @@ class SynthSpec:
     seed: int = 0
 
 
-def parse_override(text: str) -> dict:
-    """``train.num_steps=5`` -> ``{"train": {"num_steps": 5}}`` (the value is TOML)."""
-    key, sep, value = text.partition("=")
-    if not sep:
-        raise ConfigError(f"--set {text!r}: expected KEY=VALUE")
-    try:
-        parsed = tomllib.loads(f"v = {value}")["v"]
-    except tomllib.TOMLDecodeError:
-        parsed = value  # a bare string
-    out: dict = {}
-    node = out
-    parts = key.strip().split(".")
-    for part in parts[:-1]:
-        node = node.setdefault(part, {})
-    node[parts[-1]] = parsed
-    return out
-
-
 def load_job(path: str, overrides: list[str]) -> tuple[JobConfig, dict[str, SynthSpec]]:
     """The validated config and the ``[synthesize]`` specs of a job file."""
     try:
@@ -63,7 +45,7 @@ def load_job(path: str, overrides: list[str]) -> tuple[JobConfig, dict[str, Synt
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such job file") from None
     for text in overrides:
-        values = merge_dicts(values, parse_override(text))
+        values = merge_dicts(values, parse_overrides([text]))
     synth_table = values.pop("synthesize", {})
     unknown = sorted(set(synth_table) - set(SYNTH_KEYS))
     if unknown:

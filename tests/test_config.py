@@ -22,7 +22,12 @@ def test_paper_preset_matches_reference_sizes():
     assert model.num_points == 40000
     assert [sa.num_centers for sa in model.set_abstraction] == [2048, 1024, 512, 256]
     assert [sa.radius for sa in model.set_abstraction] == [0.2, 0.4, 0.8, 1.2]
-    assert (model.d_model, model.num_layers, model.num_heads, model.num_proposals) == (288, 6, 8, 256)
+    assert (model.d_model, model.num_layers, model.num_heads, model.num_proposals) == (
+        288,
+        6,
+        8,
+        256,
+    )
 
 
 def test_override_wins_over_preset():

@@ -44,7 +44,10 @@ def test_overrides_select_data_and_start_point(tmp_path):
     baseline = cell_overrides(Cell("omni", "supervised", 1.0, 0), spec, folders, tmp_path)
     assert baseline["data"]["unlabelled"] == ""  # labelled domain only
     pretrain = cell_overrides(Cell("pretrain", "supervised", 0.1, 0), spec, folders, tmp_path)
-    assert pretrain["train"]["num_steps"] == spec.pretrain_steps and "init_checkpoint" not in pretrain["train"]
+    assert (
+        pretrain["train"]["num_steps"] == spec.pretrain_steps
+        and "init_checkpoint" not in pretrain["train"]
+    )
 
 
 def test_only_keeps_the_pretrain_cells_it_needs():
@@ -66,13 +69,24 @@ def test_summary_groups_f1_by_row_and_method():
     spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
 
     def result(setting, method, fraction, seed, f1, variant=""):
-        return {"setting": setting, "method": method, "fraction": fraction, "seed": seed,
-                "variant": variant, "summary": {"final_eval": {"f1": f1, "strict_f1": f1 / 2}}}
+        return {
+            "setting": setting,
+            "method": method,
+            "fraction": fraction,
+            "seed": seed,
+            "variant": variant,
+            "summary": {"final_eval": {"f1": f1, "strict_f1": f1 / 2}},
+        }
 
     table = summarize(
-        [result("semi", "supervised", 0.1, 0, 0.2), result("semi", "supervised", 0.1, 1, 0.3),
-         result("semi", "qmt_gmf", 0.1, 0, 0.4), result("pretrain", "supervised", 0.1, 0, 0.1),
-         result("omni", "supervised", 1.0, 0, 0.1), result("omni", "qmt_gmf", 1.0, 0, 0.2)],
+        [
+            result("semi", "supervised", 0.1, 0, 0.2),
+            result("semi", "supervised", 0.1, 1, 0.3),
+            result("semi", "qmt_gmf", 0.1, 0, 0.4),
+            result("pretrain", "supervised", 0.1, 0, 0.1),
+            result("omni", "supervised", 1.0, 0, 0.1),
+            result("omni", "qmt_gmf", 1.0, 0, 0.2),
+        ],
         spec,
     )
     assert table["fractions"]["0.1"] == {"supervised": [0.2, 0.3], "qmt_gmf": [0.4]}
@@ -90,7 +104,9 @@ def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch):
     grid = ROOT / "benchmarks/grids/smoke.toml"
     (tmp_path / "jobs").mkdir()
     (tmp_path / "jobs/experiment.toml").write_text((ROOT / "jobs/experiment.toml").read_text())
-    args = argparse.Namespace(grid=str(grid), out="cells", only=None, max_hours=1.0, summarize=False)
+    args = argparse.Namespace(
+        grid=str(grid), out="cells", only=None, max_hours=1.0, summarize=False
+    )
     assert run_experiment(args) == 0
     results = sorted((tmp_path / "cells").glob("*/result.json"))
     assert len(results) == len(grid_cells(load_grid(grid)))

@@ -17,12 +17,12 @@ import torch
 # importable under pytest's default rootdir-based import mode).
 from test_train_step import box_room, tiny_config  # noqa: E402
 
-from omnipq.config import JobConfig, config_to_dict, load_config
+from omnipq.config import JobConfig, config_to_dict, load_config, parse_overrides
 from omnipq.data.store import read_folder, write_scan
 from omnipq.evaluation.predictions import read_predictions, score_predictions
 from omnipq.training.checkpoint import load_model_for_inference
 from omnipq.training.data import load_local_data, split_labelled
-from omnipq.training.local import parse_overrides, run_train, train_local
+from omnipq.training.local import run_train, train_local
 from omnipq.training.predict import evaluate_model, predict_scan, run_eval, run_predict
 
 

@@ -64,7 +64,8 @@ def workdir(tmp_path_factory) -> Path:
 def test_two_node_fit_teacher_identical_and_resume(two_nodes, workdir):
     from omnipq.distributed.trainer import run_training
 
-    config = smoke_config(workdir, "twonode")
+    # 0.75 CPU per worker on 1-CPU nodes: the placement group cannot pack both on one node.
+    config = smoke_config(workdir, "twonode", "ray.cpus_per_worker=0.75")
     summary = run_training(config, evaluate=True)
     m = summary.metrics
     assert summary.steps == config.train.num_steps == m["step"]
@@ -104,8 +105,14 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
     while not handles:
         time.sleep(0.1)
     ledger = handles[0]
-    deadline = time.monotonic() + 300
-    while ray.get(ledger.max_step.remote()) < 4 and time.monotonic() < deadline:
+    # A checkpoint is durable once Train's controller registered it (it polls every 2 s):
+    # wait for it in the run's snapshot, and for a step after it, then kill rank 1.
+    snapshot = config.run_dir.parent / "ray" / config.run.name / "checkpoint_manager_snapshot.json"
+    deadline = time.monotonic() + 400
+    while time.monotonic() < deadline:
+        registered = snapshot.is_file() and json.loads(snapshot.read_text())["checkpoint_results"]
+        if registered and ray.get(ledger.max_step.remote()) >= 4:
+            break
         time.sleep(0.2)
     step_at_kill = ray.get(ledger.max_step.remote())
     victim = next(w for w in ray.get(ledger.workers.remote()) if w.rank == 1 and w.attempt == 1)

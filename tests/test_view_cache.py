@@ -35,20 +35,32 @@ def test_disk_cache_is_reused_and_equals_fresh_fps(tmp_path):
     np.testing.assert_array_equal(indices, again)
     # the cached sample is a genuine FPS sample: same set as FPS from its seed
     seed = int(np.random.SeedSequence([__import__("zlib").crc32(b"b"), 1]).generate_state(1)[0])
-    np.testing.assert_array_equal(np.sort(indices), np.sort(farthest_point_indices(scan.points, 256, seed)))
+    np.testing.assert_array_equal(
+        np.sort(indices), np.sort(farthest_point_indices(scan.points, 256, seed))
+    )
 
 
 def test_student_and_teacher_views_differ_with_cache(tmp_path):
     labelled = [_scan(f"l{i}") for i in range(3)]
     unlabelled = [_scan(f"u{i}", labelled=False) for i in range(3)]
     stream = StepInputStream(
-        labelled, unlabelled, num_points=256, batch_size=2, num_unlabelled=2,
-        with_teacher_view=True, seed=0, prefetch=False,
+        labelled,
+        unlabelled,
+        num_points=256,
+        batch_size=2,
+        num_unlabelled=2,
+        with_teacher_view=True,
+        seed=0,
+        prefetch=False,
         view_cache=ViewCache(4, 256, 0, str(tmp_path)),
     )
     inputs = stream.batch_at(0)
     assert inputs.student_view.scan_ids == inputs.teacher_view.scan_ids
     for b in range(inputs.student_view.size):
-        assert not np.array_equal(inputs.student_view.points[b].numpy(), inputs.teacher_view.points[b].numpy())
+        assert not np.array_equal(
+            inputs.student_view.points[b].numpy(), inputs.teacher_view.points[b].numpy()
+        )
     # a pure function of the step
-    np.testing.assert_array_equal(stream.batch_at(3).student_view.points, stream.batch_at(3).student_view.points)
+    np.testing.assert_array_equal(
+        stream.batch_at(3).student_view.points, stream.batch_at(3).student_view.points
+    )

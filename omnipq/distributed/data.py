@@ -207,18 +207,20 @@ def scan_dataset(
 ) -> ray.data.Dataset:
     """A lazy, streamed dataset of preprocessed rows (see the module docstring).
 
-    Shuffled per pass by randomising the block order (one file per block), so a
-    new epoch visits the files in another order without a global shuffle.
+    Shuffled per pass at the file level (one file per block), so a new epoch visits
+    the files in another order without a global shuffle.
     """
     reader_kwargs = {"filesystem": filesystem} if filesystem is not None else {}
     ds = ray.data.read_binary_files(
         list(paths),
         include_paths=True,
+        # A new file order on every pass, without the all-to-all barrier of
+        # randomize_block_order (which waits for every read before the first row).
+        shuffle="files",
         override_num_blocks=max(1, len(paths)),
         num_cpus=ray_config.cpus_per_data_task,
         **reader_kwargs,
     )
-    ds = ds.randomize_block_order()
     ds = ds.map(
         prepare_row,
         fn_kwargs={
@@ -230,7 +232,8 @@ def scan_dataset(
         },
         num_cpus=ray_config.cpus_per_data_task,
     )
-    return ds.filter(_is_ok)
+    # Same CPU share as the map (the default of 1 CPU would starve a 2-core box), so they fuse.
+    return ds.filter(_is_ok, num_cpus=ray_config.cpus_per_data_task)
 
 
 def build_datasets(config: JobConfig, ledger=None) -> tuple[dict[str, ray.data.Dataset], ScanPools]:

@@ -151,9 +151,8 @@ def train_worker(loop_config: dict) -> None:
     seed_everything(config.train.seed + RANK_SEED_STRIDE * rank + state.step)
     state.student = ray.train.torch.prepare_model(state.student)
 
-    attempt = 0
-    if is_rank0:
-        attempt = ray.get(ledger.start_attempt.remote(restored_step))
+    attempt = ray.get(ledger.start_attempt.remote(restored_step)) if is_rank0 else 0
+    attempt = int(gather_strings(str(attempt))[0])  # every rank learns rank 0's attempt number
     node_id = ray.get_runtime_context().get_node_id()
     ledger.register_worker.remote(attempt, rank, os.getpid(), node_id)
 

@@ -171,7 +171,9 @@ def load_model_for_inference(
     return model, config
 
 
-def initialize_from_checkpoint(path: str | Path, state: TrainState, weights: str = "student") -> None:
+def initialize_from_checkpoint(
+    path: str | Path, state: TrainState, weights: str = "student"
+) -> None:
     """Copy the ``weights`` (student or teacher) of a finished run into a fresh state's student
     and teacher; the optimizer, schedule and step stay new (``train.init_checkpoint``).
 
@@ -187,7 +189,11 @@ def initialize_from_checkpoint(path: str | Path, state: TrainState, weights: str
     )
     if diffs:
         raise CheckpointError(path, "written for another model config: " + "; ".join(diffs))
-    source = payload["teacher"] if weights == "teacher" and payload["teacher"] is not None else payload["student"]
+    source = (
+        payload["teacher"]
+        if weights == "teacher" and payload["teacher"] is not None
+        else payload["student"]
+    )
     _load_module(path, state.student_module, source, "student")
     if state.teacher is not None:
         _load_module(path, state.teacher, source, "teacher")

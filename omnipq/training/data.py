@@ -113,7 +113,9 @@ class ViewCache:
             ):
                 indices = None
         if indices is None:
-            seed = int(np.random.SeedSequence([scan_key(scan.scan_id), variant]).generate_state(1)[0])
+            seed = int(
+                np.random.SeedSequence([scan_key(scan.scan_id), variant]).generate_state(1)[0]
+            )
             indices = farthest_point_indices(scan.points, self.num_points, seed).astype(np.int32)
             if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)

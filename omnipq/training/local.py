@@ -12,10 +12,9 @@ import logging
 import time
 from pathlib import Path
 
-import tomllib
 import torch
 
-from omnipq.config import ConfigError, JobConfig, load_config
+from omnipq.config import JobConfig, load_config, parse_overrides
 from omnipq.monitoring.sink import MetricsSink, NullSink
 from omnipq.training.checkpoint import (
     initialize_from_checkpoint,
@@ -209,28 +208,6 @@ def _checkpoint(path: Path, state: TrainState, sink: MetricsSink) -> None:
 
 
 # ---------------------------------------------------------------- CLI
-
-
-def parse_overrides(items: list[str]) -> dict:
-    """``["train.num_steps=50", "run.name=x"]`` -> nested dict; values are TOML literals
-    (a value that is not valid TOML is taken as a plain string)."""
-    overrides: dict = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key.strip():
-            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE")
-        try:
-            value = tomllib.loads(f"value = {text.strip()}")["value"]
-        except tomllib.TOMLDecodeError:
-            value = text.strip()
-        node = overrides
-        parts = key.strip().split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"--set {item!r}: {part} is set twice")
-        node[parts[-1]] = value
-    return overrides
 
 
 def run_train(args: argparse.Namespace) -> int:
