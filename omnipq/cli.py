@@ -77,6 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.set_defaults(run=_handler("omnipq.training.local:run_train"))
 
+    # Listed for --help; main() hands everything after "job" to omnipq.job untouched.
+    commands.add_parser(
+        "job", help="run a job on Ray: omnipq job --config J.toml (python -m omnipq.job)"
+    )
+
     predict = commands.add_parser("predict", help="predict walls for a scan file or folder")
     predict.add_argument("--checkpoint", required=True)
     predict.add_argument("--input", required=True, help="npz/ply/pcd file or a folder of them")
@@ -123,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["job"]:
+        return importlib.import_module("omnipq.job").main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
