@@ -87,8 +87,28 @@ def model_preset(name: str) -> dict:
                 ffn_dim=256,
                 dropout=0.1,
             )
+        case "tiny":
+            # A debug size that trains a step in well under a second (tests, smoke runs).
+            return dict(
+                num_points=512,
+                set_abstraction=(
+                    SetAbstractionConfig(128, 0.4, 8, (16, 16, 32)),
+                    SetAbstractionConfig(64, 0.8, 8, (32, 32, 32)),
+                    SetAbstractionConfig(32, 1.2, 8, (32, 32, 32)),
+                    SetAbstractionConfig(16, 1.6, 8, (32, 32, 32)),
+                ),
+                fp_channels=32,
+                num_proposals=16,
+                d_model=32,
+                num_layers=1,
+                num_heads=2,
+                ffn_dim=64,
+                dropout=0.1,
+            )
         case _:
-            raise ConfigError(f"model.preset: unknown preset {name!r} (known: 'small', 'paper')")
+            raise ConfigError(
+                f"model.preset: unknown preset {name!r} (known: 'small', 'paper', 'tiny')"
+            )
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from omnipq.config import JobConfig, ModelConfig, SemiConfig, SetAbstractionConfig, TrainConfig
+from omnipq.config import JobConfig, ModelConfig, SemiConfig, TrainConfig, model_preset
 from omnipq.training.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -21,23 +21,7 @@ from omnipq.training.state import build_train_state
 
 
 def tiny_config(method: str = "qmt", d_model: int = 32) -> JobConfig:
-    model = ModelConfig(
-        preset="small",
-        num_points=512,
-        set_abstraction=(
-            SetAbstractionConfig(128, 0.4, 8, (16, 16, 32)),
-            SetAbstractionConfig(64, 0.8, 8, (32, 32, 32)),
-            SetAbstractionConfig(32, 1.2, 8, (32, 32, 32)),
-            SetAbstractionConfig(16, 1.6, 8, (32, 32, 32)),
-        ),
-        fp_channels=32,
-        num_proposals=16,
-        d_model=d_model,
-        num_layers=1,
-        num_heads=2,
-        ffn_dim=64,
-        dropout=0.1,
-    )
+    model = ModelConfig(preset="tiny", **{**model_preset("tiny"), "d_model": d_model})
     return JobConfig(model=model, semi=SemiConfig(method=method), train=TrainConfig(num_steps=10))
 
 
@@ -173,7 +157,9 @@ def test_initialize_from_checkpoint_copies_student_into_student_and_teacher(tmp_
     save_checkpoint(path, supervised)
     semi = build_train_state(tiny_config("qmt_gmf"), "cpu")
     initialize_from_checkpoint(path, semi)
-    _assert_state_dicts_equal(semi.student_module.state_dict(), supervised.student_module.state_dict())
+    _assert_state_dicts_equal(
+        semi.student_module.state_dict(), supervised.student_module.state_dict()
+    )
     _assert_state_dicts_equal(semi.teacher.state_dict(), supervised.student_module.state_dict())
     assert semi.step == 0  # a new run: fresh optimizer and schedule
     with pytest.raises(CheckpointError, match="d_model"):

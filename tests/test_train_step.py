@@ -16,8 +16,8 @@ from omnipq.config import (
     ModelConfig,
     OptimConfig,
     SemiConfig,
-    SetAbstractionConfig,
     TrainConfig,
+    model_preset,
 )
 from omnipq.data.batch import collate_scans
 from omnipq.data.scan import Scan, validate_scan
@@ -42,23 +42,7 @@ NO_AUGMENT = AugmentConfig(flip=False, rotate=False, scale=False)
 def tiny_config(
     method: str = "qmt", dropout: float = 0.1, augment: AugmentConfig | None = None
 ) -> JobConfig:
-    model = ModelConfig(
-        preset="small",
-        num_points=512,
-        set_abstraction=(
-            SetAbstractionConfig(128, 0.4, 8, (16, 16, 32)),
-            SetAbstractionConfig(64, 0.8, 8, (32, 32, 32)),
-            SetAbstractionConfig(32, 1.2, 8, (32, 32, 32)),
-            SetAbstractionConfig(16, 1.6, 8, (32, 32, 32)),
-        ),
-        fp_channels=32,
-        num_proposals=16,
-        d_model=32,
-        num_layers=1,
-        num_heads=2,
-        ffn_dim=64,
-        dropout=dropout,
-    )
+    model = ModelConfig(preset="tiny", **{**model_preset("tiny"), "dropout": dropout})
     return JobConfig(
         model=model,
         data=DataConfig(augment=augment or AugmentConfig()),
