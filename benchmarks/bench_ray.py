@@ -106,7 +106,7 @@ def _count_worker(loop_config: dict) -> None:
     count = 0
     while True:
         student, _ = shard.next()
-        if shard.epoch > 0:  # the next pass began: the first one is complete
+        if shard.epoch > 0:  # the next pass began: the first one (3 epochs) is complete
             break
         count += student.size
     seconds = time.perf_counter() - start
@@ -130,8 +130,10 @@ def bench_data(config, paths: list[str]) -> list[tuple[str, float, float]]:
     start = time.perf_counter()
     for path in paths:  # the plain loop: read, decode, sample two views
         prepare_row({"bytes": Path(path).read_bytes(), "path": path}, k, 0, False, False)
-    rate_local = len(paths) / (time.perf_counter() - start)
-    ds = scan_dataset(paths, None, k, 0, False, False, config.ray)
+    rate_local = len(paths) / (time.perf_counter() - start)  # one epoch: no start-up to pay
+    # Three epochs in one streamed pass, as a training run streams them (build_datasets):
+    # the worker start-up and the first read are paid once, not per epoch.
+    ds = scan_dataset(paths, None, k, 0, False, False, config.ray, num_passes=3)
     with tempfile.TemporaryDirectory() as storage:
         trainer = TorchTrainer(
             _count_worker,

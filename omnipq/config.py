@@ -167,6 +167,14 @@ class LossConfig:
     negative_radius: float = 0.6
     score_class_weights: tuple[float, float] = (0.4, 0.6)
     score_weight: float = 0.5
+    # assignment: the reference (positive seeds are walls); quality: a positive's score target
+    # is the quality of its own predicted quad, 1 - worst corner error / (2 quality_tolerance),
+    # so a score above 0.5 means "all corners within quality_tolerance" (the metric's test).
+    score_target: str = "assignment"
+    quality_tolerance: float = 0.4
+    # Weight of the mean corner distance (L1 in metres, either corner order), 0 in the
+    # reference: it ties centre, normal and size together the way the metric does.
+    corner_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -398,6 +406,12 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError(
             f"loss.assignment: {config.loss.assignment!r} is not center, center_xy or surface"
         )
+    if config.loss.score_target not in ("assignment", "quality"):
+        raise ConfigError(
+            f"loss.score_target: {config.loss.score_target!r} is not assignment or quality"
+        )
+    if config.loss.quality_tolerance <= 0 or config.loss.corner_weight < 0:
+        raise ConfigError("loss.quality_tolerance must be > 0 and loss.corner_weight >= 0")
     if config.loss.negative_radius < config.loss.positive_radius:
         raise ConfigError("loss.negative_radius must be at least loss.positive_radius")
     if config.semi.gmf_filter not in ("mixture", "fixed"):

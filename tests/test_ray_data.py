@@ -14,7 +14,13 @@ ray = pytest.importorskip("ray")
 from omnipq.config import DataConfig, RayConfig  # noqa: E402
 from omnipq.data.scan import Scan  # noqa: E402
 from omnipq.data.store import write_scan  # noqa: E402
-from omnipq.distributed.data import labelled_split, resolve_pools, scan_dataset  # noqa: E402
+from omnipq.distributed.data import (  # noqa: E402
+    epoch_order,
+    labelled_split,
+    passes_for_run,
+    resolve_pools,
+    scan_dataset,
+)
 from omnipq.distributed.ledger import RunLedger  # noqa: E402
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
@@ -29,6 +35,22 @@ def test_labelled_split_is_first_int_n_p_of_sorted_ids():
     labelled, rest = labelled_split(paths, 0.3)
     ids = sorted(paths)
     assert labelled == ids[: int(7 * 0.3)] and rest == ids[int(7 * 0.3) :]
+
+
+def test_epoch_order_is_a_sequence_of_distinct_seeded_permutations():
+    paths = [f"/d/s{i}.npz" for i in range(20)]
+    order = epoch_order(paths, 3, seed=7)
+    epochs = [order[i * 20 : (i + 1) * 20] for i in range(3)]
+    assert len(order) == 60 and all(sorted(e) == sorted(paths) for e in epochs)
+    assert epochs[0] != epochs[1] != epochs[2]
+    assert order == epoch_order(paths, 3, seed=7) and order != epoch_order(paths, 3, seed=8)
+
+
+def test_passes_for_run_covers_the_run():
+    # 100 steps x 8 scans (2 ranks x batch 4) over 30 files: 27 epochs, plus one spare.
+    assert passes_for_run(30, 8, 100) == 28
+    assert passes_for_run(30, 8, 100, cap=10) == 10
+    assert passes_for_run(0, 8, 100) == 1 and passes_for_run(1000, 4, 1) == 2
 
 
 @pytest.fixture(scope="module")
@@ -82,6 +104,22 @@ def test_pool_bigger_than_object_store_streams(big_pool):
                 # Both views are subsets of the scan's points, drawn with different seeds.
                 assert not np.array_equal(batch["student_points"], batch["teacher_points"])
             assert sorted(seen) == [f"scan{i:03d}" for i in range(NUM_GOOD)]
+        # Several epochs in one streamed pass: every good scan once per epoch, bad files
+        # recorded once however often they are met.
+        two_epochs = scan_dataset(
+            pools.labelled[:8],
+            None,
+            num_points=128,
+            base_seed=0,
+            drop_walls=False,
+            need_normals=False,
+            ray_config=RayConfig(cpus_per_data_task=0.5),
+            ledger=ledger,
+            num_passes=2,
+        )
+        seen = [str(s) for b in two_epochs.iter_batches(batch_size=4) for s in b["scan_id"]]
+        good = [Path(p).stem for p in pools.labelled[:8] if "bad" not in p]
+        assert sorted(seen) == sorted(good * 2)
         summary = ray.get(ledger.summary.remote())
         assert sorted(Path(p).name for p, _ in summary.bad_files) == [
             "bad_empty.npz",

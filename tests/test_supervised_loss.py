@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 import pytest
 import torch
 
@@ -13,8 +12,10 @@ from omnipq.config import LossConfig
 from omnipq.losses.supervised import (
     assign_targets,
     center_loss,
+    corner_errors,
     layout_loss,
     normal_loss,
+    quad_quality,
     score_loss,
     size_loss,
 )
@@ -179,8 +180,17 @@ def test_seed_to_wall_distance_matches_dense_rectangle_sampling():
     rng = np.random.default_rng(3)
     angle = rng.uniform(0, 2 * np.pi, size=3)
     walls = np.stack(
-        [rng.uniform(-2, 2, 3), rng.uniform(-2, 2, 3), rng.uniform(0.5, 1.5, 3),
-         np.cos(angle), np.sin(angle), np.zeros(3), rng.uniform(1, 4, 3), rng.uniform(2, 3, 3)], 1
+        [
+            rng.uniform(-2, 2, 3),
+            rng.uniform(-2, 2, 3),
+            rng.uniform(0.5, 1.5, 3),
+            np.cos(angle),
+            np.sin(angle),
+            np.zeros(3),
+            rng.uniform(1, 4, 3),
+            rng.uniform(2, 3, 3),
+        ],
+        1,
     )
     points = rng.uniform(-3, 3, size=(50, 3))
     got = seed_to_wall_distance(torch.tensor(points)[None], torch.tensor(walls)[None])[0].numpy()
@@ -188,6 +198,82 @@ def test_seed_to_wall_distance_matches_dense_rectangle_sampling():
     u, v = np.meshgrid(np.linspace(-0.5, 0.5, 201), np.linspace(-0.5, 0.5, 201))
     for g, (cx, cy, cz, nx, ny, _, w, h) in enumerate(walls):
         tangent = np.array([ny, -nx, 0.0])
-        grid = np.array([cx, cy, cz]) + (u.ravel() * w)[:, None] * tangent + (v.ravel() * h)[:, None] * np.array([0, 0, 1.0])
+        grid = (
+            np.array([cx, cy, cz])
+            + (u.ravel() * w)[:, None] * tangent
+            + (v.ravel() * h)[:, None] * np.array([0, 0, 1.0])
+        )
         reference = np.linalg.norm(points[:, None, :] - grid[None], axis=-1).min(1)
         np.testing.assert_allclose(got[:, g], reference, atol=max(w, h) / 200)
+
+
+def test_corner_errors_match_the_metric_corner_distance():
+    # The worst corner distance is the metric's own quantity (numpy float64, either order).
+    from omnipq.evaluation.metric import corner_distance_matrix
+
+    rng = np.random.default_rng(3)
+    angle_p, angle_t = rng.uniform(0, 2 * np.pi, (2, 1, 50))
+    center_p, center_t = rng.normal(0, 1, (2, 1, 50, 3))
+    size_p, size_t = rng.uniform(0.5, 4, (2, 1, 50, 2))
+    normal_p = np.stack([np.cos(angle_p), np.sin(angle_p), 0 * angle_p], -1)
+    normal_t = np.stack([np.cos(angle_t), np.sin(angle_t), 0 * angle_t], -1)
+    pred = np.concatenate([center_p, normal_p, size_p], -1)
+    target = np.concatenate([center_t, normal_t, size_t], -1)
+    head = _head(pred[..., 0:3], pred[..., 3:6], pred[..., 6:8], np.zeros((1, 50, 2)))
+    mean, worst = corner_errors(head, torch.tensor(target, dtype=torch.float32))
+    expected = np.array(
+        [corner_distance_matrix(pred[0, i : i + 1], target[0, i : i + 1])[0, 0] for i in range(50)]
+    )
+    np.testing.assert_allclose(worst[0].detach().numpy(), expected, rtol=1e-5, atol=1e-5)
+    assert (mean <= worst + 1e-6).all()
+
+
+def test_corner_errors_by_hand_and_normal_sign_free():
+    target = torch.tensor([[wall(0, 0, 1, 1, 0, 2, 2)] * 3])
+    # Shifted 0.3 along the normal: every corner 0.3 off. Width 2 too wide: corners 1 off
+    # along the tangent. The same quad with the normal flipped: exact.
+    head = _head(
+        [[[0.3, 0, 1], [0.0, 0, 1], [0.0, 0, 1]]],
+        [[[1.0, 0, 0], [1.0, 0, 0], [-1.0, 0, 0]]],
+        [[[2.0, 2], [4.0, 2], [2.0, 2]]],
+        [[[0.0, 0]] * 3],
+    )
+    mean, worst = corner_errors(head, target)
+    np.testing.assert_allclose(mean[0].detach().numpy(), [0.3, 1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(worst[0].detach().numpy(), [0.3, 1.0, 0.0], atol=1e-6)
+
+
+def test_quad_quality_is_one_half_at_the_tolerance():
+    worst = torch.tensor([0.0, 0.2, 0.4, 0.8, 3.0])
+    np.testing.assert_allclose(quad_quality(worst, 0.4).numpy(), [1.0, 0.75, 0.5, 0.0, 0.0])
+
+
+def test_score_loss_with_a_soft_target_by_hand():
+    # Zero logits: CE against (1 - q, q) is log 2 for every q. Positive q = 0.5 weighs
+    # 0.5 * 0.4 + 0.5 * 0.6 = 0.5, a negative 0.4, the ignored one nothing; divide by 2.
+    logits = torch.zeros(1, 3, 2)
+    positive = torch.tensor([[True, False, False]])
+    negative = torch.tensor([[False, True, False]])
+    target = torch.tensor([[0.5, 0.9, 0.9]])  # the targets of non-positives are ignored
+    loss = score_loss(logits, positive, negative, (0.4, 0.6), target)
+    assert loss.item() == pytest.approx((0.5 + 0.4) * math.log(2) / 2, rel=1e-5)
+    # Target 1 reduces to the hard-label loss.
+    hard = score_loss(logits, positive, negative, (0.4, 0.6))
+    soft = score_loss(logits, positive, negative, (0.4, 0.6), torch.ones(1, 3))
+    assert soft.item() == pytest.approx(hard.item(), rel=1e-6)
+
+
+def test_layout_loss_corner_weight_adds_the_mean_corner_distance():
+    walls = torch.tensor([[wall(0, 0, 1, 1, 0, 2, 2)]])
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    proposal_xyz = torch.tensor([[[0.1, 0, 1]]])
+    head = _head([[[0.0, 0, 1]]], [[[1.0, 0, 0]]], [[[4.0, 2]]], [[[0.0, 0]]])
+    output = LayoutOutput(heads=(head,), seed_xyz=proposal_xyz, proposal_xyz=proposal_xyz)
+    labelled = torch.tensor([True])
+    plain = layout_loss(output, walls, mask, labelled, CONFIG)
+    weighted = layout_loss(output, walls, mask, labelled, LossConfig(corner_weight=2.0))
+    assert plain.corner.item() == pytest.approx(1.0, rel=1e-5)
+    assert weighted.total.item() == pytest.approx(plain.total.item() + 2.0, rel=1e-5)
+    # Quality target: the worst corner is 1 m > 2 x 0.4 m, so the target is 0 (a negative).
+    quality = layout_loss(output, walls, mask, labelled, LossConfig(score_target="quality"))
+    assert quality.score.item() == pytest.approx(0.4 * math.log(2), rel=1e-5)

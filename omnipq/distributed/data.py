@@ -195,6 +195,28 @@ def _is_ok(row: dict) -> bool:
     return bool(row["ok"])
 
 
+def epoch_order(paths: Sequence[str], num_passes: int, seed: int) -> list[str]:
+    """``num_passes`` seeded permutations of ``paths``, one after the other.
+
+    One streamed pass over this list is ``num_passes`` epochs: the pipeline starts once
+    (Ray Data worker processes import torch and open3d, and a new pass waits for its first
+    read) instead of once per epoch, which on a small pool cost more than the epoch itself.
+    """
+    order: list[str] = []
+    for epoch in range(num_passes):
+        rng = np.random.default_rng([seed, epoch])
+        order += [paths[i] for i in rng.permutation(len(paths))]
+    return order
+
+
+def passes_for_run(pool_size: int, scans_per_step: int, num_steps: int, cap: int = 64) -> int:
+    """Epochs one streamed pass must hold to feed ``num_steps`` steps of the whole worker group
+    (``scans_per_step`` summed over the ranks), plus one for ``drop_last`` and restarts."""
+    if pool_size <= 0:
+        return 1
+    return max(1, min(cap, -(-num_steps * scans_per_step // pool_size) + 1))
+
+
 def scan_dataset(
     paths: Sequence[str],
     filesystem,
@@ -204,20 +226,23 @@ def scan_dataset(
     need_normals: bool,
     ray_config: RayConfig,
     ledger=None,
+    num_passes: int = 1,
 ) -> ray.data.Dataset:
     """A lazy, streamed dataset of preprocessed rows (see the module docstring).
 
-    Shuffled per pass at the file level (one file per block), so a new epoch visits
-    the files in another order without a global shuffle.
+    ``num_passes`` > 1: one pass of the dataset visits every file that many times, each
+    epoch in its own seeded order (:func:`epoch_order`). ``num_passes`` = 1: the files are
+    shuffled per pass at the file level (one file per block), without a global shuffle.
     """
     reader_kwargs = {"filesystem": filesystem} if filesystem is not None else {}
+    files = list(paths) if num_passes <= 1 else epoch_order(paths, num_passes, base_seed)
     ds = ray.data.read_binary_files(
-        list(paths),
+        files,
         include_paths=True,
         # A new file order on every pass, without the all-to-all barrier of
         # randomize_block_order (which waits for every read before the first row).
-        shuffle="files",
-        override_num_blocks=max(1, len(paths)),
+        shuffle="files" if num_passes <= 1 else None,
+        override_num_blocks=max(1, len(files)),
         num_cpus=ray_config.cpus_per_data_task,
         **reader_kwargs,
     )
@@ -237,7 +262,10 @@ def scan_dataset(
 
 
 def build_datasets(config: JobConfig, ledger=None) -> tuple[dict[str, ray.data.Dataset], ScanPools]:
-    """``{"labelled": ds, "unlabelled": ds}`` (the second only for semi-supervised runs)."""
+    """``{"labelled": ds, "unlabelled": ds}`` (the second only for semi-supervised runs).
+
+    Each dataset holds as many epochs as the run consumes (:func:`passes_for_run`).
+    """
     pools = resolve_pools(config.data, config.semi.method)
     common = dict(
         filesystem=pools.filesystem,
@@ -246,14 +274,25 @@ def build_datasets(config: JobConfig, ledger=None) -> tuple[dict[str, ray.data.D
         ray_config=config.ray,
         ledger=ledger,
     )
+    workers, steps = config.ray.num_workers, config.train.num_steps
     datasets = {
-        LABELLED: scan_dataset(pools.labelled, drop_walls=False, need_normals=False, **common)
+        LABELLED: scan_dataset(
+            pools.labelled,
+            drop_walls=False,
+            need_normals=False,
+            num_passes=passes_for_run(
+                len(pools.labelled), workers * config.train.batch_size, steps
+            ),
+            **common,
+        )
     }
     if pools.unlabelled:
+        per_step = config.semi.unlabelled_per_batch or config.train.batch_size
         datasets[UNLABELLED] = scan_dataset(
             pools.unlabelled,
             drop_walls=True,
             need_normals=uses_gmf(config.semi.method),
+            num_passes=passes_for_run(len(pools.unlabelled), workers * per_step, steps),
             **common,
         )
     return datasets, pools
@@ -342,7 +381,8 @@ def step_inputs_from_views(
 class CyclingShard:
     """Endless batches of one dataset shard: a new shuffled pass starts when one ends.
 
-    ``epoch`` counts completed passes (the data position saved in checkpoints).
+    ``epoch`` counts completed passes (the data position saved in checkpoints); a pass
+    holds as many epochs of the pool as the run needs (:func:`build_datasets`).
     All ranks get equal shards (``streaming_split(equal=True)``), so every rank
     starts its next pass at the same step and the split's epochs stay in lockstep.
     """

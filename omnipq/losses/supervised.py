@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from omnipq.config import LossConfig
+from omnipq.geometry.quads import MIRRORED_CORNER_ORDER
 from omnipq.model.output import LayoutOutput, QuadPrediction
 
 _EPS = 1e-6
@@ -47,6 +48,7 @@ class SupervisedLoss(NamedTuple):
     center: torch.Tensor
     normal: torch.Tensor
     size: torch.Tensor
+    corner: torch.Tensor
 
 
 def assign_targets(
@@ -106,16 +108,64 @@ def score_loss(
     positive: torch.Tensor,
     negative: torch.Tensor,
     class_weights: tuple[float, float],
+    target: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Weighted 2-class cross-entropy over positives and negatives.  (B, Q, 2) -> scalar.
 
     Per-proposal CE times its class weight, divided by the number of positives + negatives
     (the reference; torch's weighted 'mean' would divide by the sum of weights instead).
+    ``target``: optional (B, Q) soft wall probability for the positives (see
+    :func:`quad_quality`); the CE is then against (1 - q, q) and the class weight is the
+    same mixture of the two weights. Negatives always have target 0.
     """
-    labels = positive.long()
-    weights = score_logits.new_tensor(class_weights)
-    ce = F.cross_entropy(score_logits.transpose(1, 2), labels, weight=weights, reduction="none")
-    return _masked_mean(ce, positive | negative)
+    if target is None:
+        labels = positive.long()
+        weights = score_logits.new_tensor(class_weights)
+        ce = F.cross_entropy(score_logits.transpose(1, 2), labels, weight=weights, reduction="none")
+        return _masked_mean(ce, positive | negative)
+    q = torch.where(positive, target.detach(), torch.zeros_like(target))
+    log_p = F.log_softmax(score_logits, dim=-1)  # (B, Q, 2)
+    ce = -((1.0 - q) * log_p[..., 0] + q * log_p[..., 1])
+    weight = (1.0 - q) * class_weights[0] + q * class_weights[1]
+    return _masked_mean(ce * weight, positive | negative)
+
+
+def quad_corners_torch(
+    center: torch.Tensor, normal: torch.Tensor, size: torch.Tensor
+) -> torch.Tensor:
+    """(..., 3), (..., 3), (..., 2) -> (..., 4, 3) corners in the order of geometry.quads.
+
+    The normal is used as given (the head's is unit and horizontal).
+    """
+    tangent = torch.stack([normal[..., 1], -normal[..., 0], torch.zeros_like(normal[..., 0])], -1)
+    up = torch.zeros_like(center)
+    up[..., 2] = 1.0
+    along = (size[..., 0:1] / 2) * tangent  # (..., 3)
+    vertical = (size[..., 1:2] / 2) * up
+    offsets = torch.stack(
+        [-along - vertical, along - vertical, along + vertical, -along + vertical], dim=-2
+    )
+    return center[..., None, :] + offsets
+
+
+def corner_errors(head: QuadPrediction, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-quad corner distances to the target quad in the better corner order.
+
+    (B, Q) quads, (B, Q, 8) targets -> (mean distance (B, Q), worst distance (B, Q)); the
+    order (direct or mirrored) is the one with the smaller worst distance, as in the metric.
+    """
+    pred = quad_corners_torch(head.center, head.normal, head.size)
+    gt = quad_corners_torch(target[..., 0:3], target[..., 3:6], target[..., 6:8])
+    direct = (pred - gt).norm(dim=-1)  # (B, Q, 4)
+    mirrored = (pred - gt[..., list(MIRRORED_CORNER_ORDER), :]).norm(dim=-1)
+    use_direct = direct.detach().amax(-1) <= mirrored.detach().amax(-1)
+    chosen = torch.where(use_direct[..., None], direct, mirrored)
+    return chosen.mean(-1), chosen.amax(-1)
+
+
+def quad_quality(worst_corner: torch.Tensor, tolerance: float) -> torch.Tensor:
+    """(B, Q) worst corner error -> (B, Q) quality in [0, 1], 0.5 exactly at ``tolerance``."""
+    return (1.0 - worst_corner.detach() / (2.0 * tolerance)).clamp(0.0, 1.0)
 
 
 def center_loss(
@@ -147,16 +197,28 @@ def size_loss(
 
 
 def head_loss(head: QuadPrediction, assignment: Assignment, config: LossConfig) -> SupervisedLoss:
-    """The quad loss of one head: centre + normal + size + score_weight * score."""
+    """The quad loss of one head: centre + normal + size + score_weight * score
+    (+ corner_weight * corner, and a quality score target, when configured)."""
     target = assignment.target
+    mean_corner, worst_corner = corner_errors(head, target)
+    quality = None
+    if config.score_target == "quality":
+        quality = quad_quality(worst_corner, config.quality_tolerance)
     score = score_loss(
-        head.score_logits, assignment.positive, assignment.negative, config.score_class_weights
+        head.score_logits,
+        assignment.positive,
+        assignment.negative,
+        config.score_class_weights,
+        quality,
     )
     center = center_loss(head.center, target[..., 0:3], assignment.positive)
     normal = normal_loss(head.normal, target[..., 3:6], assignment.positive)
     size = size_loss(head.size, target[..., 6:8], assignment.positive)
-    total = center + normal + size + config.score_weight * score
-    return SupervisedLoss(total=total, score=score, center=center, normal=normal, size=size)
+    corner = _masked_mean(mean_corner, assignment.positive)
+    total = center + normal + size + config.score_weight * score + config.corner_weight * corner
+    return SupervisedLoss(
+        total=total, score=score, center=center, normal=normal, size=size, corner=corner
+    )
 
 
 def layout_loss(

@@ -33,6 +33,7 @@ class StepMetrics:
     center: float
     normal: float
     size: float
+    corner: float = 0.0  # mean corner distance of the positives (m), logged even at weight 0
     qmt: float = 0.0
     qmt_weight: float = 0.0
     gmf: float = 0.0

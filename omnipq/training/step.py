@@ -276,6 +276,7 @@ def train_step(
         center=float(supervised.center.detach()),
         normal=float(supervised.normal.detach()),
         size=float(supervised.size.detach()),
+        corner=float(supervised.corner.detach()),
         qmt=qmt_value,
         qmt_weight=float(qmt_weight),
         gmf=gmf_value,
