@@ -159,9 +159,12 @@ def bench_train(config) -> list[tuple[str, float, float]]:
         c = replace(
             config,
             run=replace(config.run, name=f"bench-train-{workers}w-{os.getpid()}"),
-            ray=replace(config.ray, num_workers=workers),
+            # The same CPU share per worker in both runs (2 x 0.75 + the 0.25 GMF actor fill 2 CPUs).
+            ray=replace(config.ray, num_workers=workers, cpus_per_worker=0.75),
         )
-        summary = run_training(c, evaluate=False)
+        # The pools are preprocessed before the timed run, so no data task competes with the
+        # workers for the cores: what remains is DDP communication and Ray's own overhead.
+        summary = run_training(c, evaluate=False, materialize=True)
         totals = summary.metrics["totals"]
         per_worker[workers] = (
             totals["steps"] / (totals["step_s"] + totals["data_wait_s"]),
@@ -198,7 +201,7 @@ def main() -> int:
 
     parts = set(args.parts.split(","))
     tmp = Path(tempfile.mkdtemp(prefix="bench-ray-"))
-    steps = 4 if args.quick else 10
+    steps = 8 if args.quick else 20
     config, specs = load_job(
         str(REPO / "jobs" / "smoke.toml"),
         [

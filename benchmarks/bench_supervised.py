@@ -24,7 +24,7 @@ RESULTS = REPO / "benchmarks" / "results"
 
 
 def read_evaluations(run_dir: Path) -> list[dict]:
-    """The run's ``kind == "eval"`` records, by step (a resumed run may repeat a step: last wins)."""
+    """The run's ``kind == "eval"`` records by step (a resumed run may repeat one: last wins)."""
     by_step: dict[int, dict] = {}
     for line in (run_dir / "metrics.jsonl").read_text().splitlines():
         record = json.loads(line)
@@ -56,10 +56,12 @@ def plot_curve(evaluations: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def markdown(evaluations: list[dict], summary: dict, command: str) -> str:
+def markdown(evaluations: list[dict], summary: dict, command: str, run_dir: Path) -> str:
+    trained = datetime.datetime.fromtimestamp((run_dir / "metrics.jsonl").stat().st_mtime)
     lines = [
         f"Command: `{command}`  ",
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}  ",
+        f"date: {datetime.datetime.now().isoformat(timespec='seconds')} (run folder {run_dir}, "
+        f"trained until {trained.isoformat(timespec='seconds')})  ",
         f"machine: {platform.platform()}, device {summary.get('device', 'cpu')}  ",
         f"run: {summary.get('run')}, {summary.get('steps')} steps in "
         f"{summary.get('seconds', 0) / 60:.1f} min ({summary.get('scans_per_second', 0):.2f} "
@@ -110,7 +112,7 @@ def main() -> int:
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     RESULTS.mkdir(parents=True, exist_ok=True)
     plot_curve(evaluations, RESULTS / "supervised_curve.png", f"{summary.get('run', run_dir.name)}")
-    (RESULTS / "supervised.md").write_text(markdown(evaluations, summary, command))
+    (RESULTS / "supervised.md").write_text(markdown(evaluations, summary, command, run_dir))
     print(json.dumps(evaluations[-1], indent=2))
     return 0
 

@@ -9,12 +9,15 @@ order under a short header, plus the notes in ``benchmarks/results/notes/``.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SECTIONS = [
     ("semi", "Semi- and omni-supervised experiments (Tables 1-5 in shape)"),
-    ("demo", "The demo run and supervised learning curve"),
+    ("demo", "The demo run"),
+    ("supervised", "Supervised learning curve (small model, 100 % labels)"),
+    ("recipes", "Supervised recipe trials: corner loss and quality score target"),
     ("model", "Model: inference, FLOPs, FPS and ball query, training throughput"),
     ("train_step", "Train step by method (local mode)"),
     ("gmf", "Gamma Mixture Filtering: batched fit vs per-quad scipy"),
@@ -39,7 +42,9 @@ def main() -> None:
         path = HERE / "results" / f"{name}.md"
         if not path.exists():
             continue
-        parts.append(f"\n## {title}\n\n{path.read_text().strip()}\n")
+        # Relative links in results/<name>.md point into results/; RESULTS.md sits one up.
+        text = re.sub(r"\]\((?![a-z]+:|/|results/)", "](results/", path.read_text().strip())
+        parts.append(f"\n## {title}\n\n{text}\n")
     (HERE / "RESULTS.md").write_text("\n".join(parts))
     print(f"wrote {HERE / 'RESULTS.md'}")
 

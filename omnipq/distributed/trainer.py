@@ -353,7 +353,10 @@ def evaluate_checkpoint(config: JobConfig, checkpoint) -> dict:
 
 
 def run_training(
-    config: JobConfig, evaluate: bool = True, on_ledger: Callable[[object], None] | None = None
+    config: JobConfig,
+    evaluate: bool = True,
+    on_ledger: Callable[[object], None] | None = None,
+    materialize: bool = False,
 ) -> RunSummary:
     """Fit the job on the connected Ray cluster (``ray.init`` must have run) and summarise it.
 
@@ -361,6 +364,9 @@ def run_training(
         evaluate: score the last checkpoint on ``data.val`` in the driver.
         on_ledger: called with the run's :class:`RunLedger` handle before training starts
             (to watch progress, e.g. from a test or a notebook).
+        materialize: preprocess every epoch of the pools into the object store before
+            training (small pools only): the steps then run without data tasks beside them,
+            which is how the benchmark isolates the cost of distribution.
     """
     ledger = RunLedger.options(
         name=f"omnipq-ledger-{config.run.name}-{uuid.uuid4().hex[:8]}"
@@ -368,6 +374,8 @@ def run_training(
     if on_ledger is not None:
         on_ledger(ledger)
     datasets, pools = build_datasets(config, ledger)
+    if materialize:
+        datasets = {name: ds.materialize() for name, ds in datasets.items()}
     trainer = build_trainer(config, ledger, datasets)
     started = time.perf_counter()
     result = trainer.fit()
