@@ -5,7 +5,9 @@ assignment (0.2 m) calls a positive is compared with its GT wall: the worst corn
 (the metric's quantity), the centre error across and along the wall and in z, the width,
 height and normal-angle errors, the share within the 0.4 m tolerance, the mean quadness of
 positives and negatives, and how well the final quadness ranks accurate positives above
-inaccurate ones (AUC).
+inaccurate ones (AUC). ``--observability`` first counts the GT walls whose top edge no
+scan point confirms (no point within 0.1 m of the wall rectangle reaches within 0.4 m of its
+top): their height can only be guessed, an upper bound on what any model gets right.
 
     .venv/bin/python benchmarks/diagnose_quads.py runs/demo/checkpoint.pt data/demo/val
 """
@@ -22,7 +24,7 @@ from omnipq.data.batch import collate_scans
 from omnipq.data.preprocess import sample_scan
 from omnipq.data.store import read_folder
 from omnipq.evaluation.metric import corner_distance_matrix
-from omnipq.losses.supervised import assign_targets
+from omnipq.losses.supervised import assign_targets, seed_to_wall_distance
 from omnipq.training.checkpoint import load_model_for_inference
 
 
@@ -46,6 +48,20 @@ def error_components(pred: np.ndarray, target: np.ndarray) -> dict[str, np.ndarr
     }
 
 
+def unobserved_tops(scans) -> tuple[int, int]:
+    """(walls whose top edge no point confirms, walls) over labelled scans."""
+    unobserved = total = 0
+    for scan in scans:
+        distance = seed_to_wall_distance(
+            torch.from_numpy(scan.points[None]).float(), torch.from_numpy(scan.walls[None]).float()
+        )[0].numpy()  # (N, G)
+        for g, wall in enumerate(scan.walls):
+            z = scan.points[distance[:, g] < 0.1, 2]
+            total += 1
+            unobserved += int(len(z) == 0 or z.max() < wall[2] + wall[7] / 2 - 0.4)
+    return unobserved, total
+
+
 def rank_auc(positive_scores: np.ndarray, negative_scores: np.ndarray) -> float:
     """P(score of a random accurate quad > that of a random inaccurate one), ties half."""
     if len(positive_scores) == 0 or len(negative_scores) == 0:
@@ -59,11 +75,16 @@ def main() -> int:
     parser.add_argument("checkpoint")
     parser.add_argument("data")
     parser.add_argument("--num-scans", type=int, default=16)
+    parser.add_argument("--observability", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
     model, config = load_model_for_inference(args.checkpoint)
     model.eval()
-    scans = [s for s in read_folder(args.data).scans if s.walls is not None][: args.num_scans]
+    labelled = [s for s in read_folder(args.data).scans if s.walls is not None]
+    if args.observability:
+        unobserved, total = unobserved_tops(labelled)
+        print(f"{unobserved} of {total} GT walls ({unobserved / total:.1%}): top edge unobserved")
+    scans = labelled[: args.num_scans]
     batch = collate_scans([sample_scan(s, config.model.num_points, 0) for s in scans])
     with torch.no_grad():
         out = model(batch.points)
