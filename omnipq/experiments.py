@@ -234,15 +234,30 @@ def final_f1(result: dict, key: str = "f1") -> float:
     return float(result["summary"]["final_eval"][key])
 
 
+def table_key(method: str) -> str:
+    """The name of a method's column in ``semi.json`` (the supervised run is the baseline)."""
+    return "baseline" if method == "supervised" else method
+
+
 def summarize(results: list[dict], spec: GridSpec) -> dict:
-    """The machine-readable table (``benchmarks/results/semi.json``)."""
-    table: dict = {"fractions": {}, "omni": {}, "ablations": {}, "strict": {"fractions": {}}}
+    """The machine-readable table (``benchmarks/results/semi.json``): ``{"fractions":
+    {"0.1": {"baseline": [f1 per seed], "qmt": [...], ...}}, "omni": {"labelled_only": [...],
+    "qmt_gmf": [...]}, ...}`` with F1 as a fraction."""
+    table: dict = {
+        "fractions": {},
+        "omni": {},
+        "ablations": {},
+        "strict": {"fractions": {}},
+        "by_seed": {},  # fraction -> method -> seed -> F1, for differences paired by seed
+    }
     for r in results:
         if r["setting"] == "semi":
-            key = f"{r['fraction']:g}"
-            table["fractions"].setdefault(key, {}).setdefault(r["method"], []).append(final_f1(r))
+            key, name = f"{r['fraction']:g}", table_key(r["method"])
+            table["fractions"].setdefault(key, {}).setdefault(name, []).append(final_f1(r))
             strict = table["strict"]["fractions"].setdefault(key, {})
-            strict.setdefault(r["method"], []).append(final_f1(r, "strict_f1"))
+            strict.setdefault(name, []).append(final_f1(r, "strict_f1"))
+            by_seed = table["by_seed"].setdefault(key, {}).setdefault(name, {})
+            by_seed[str(r["seed"])] = final_f1(r)
         elif r["setting"] == "pretrain":
             continue
         elif r["setting"] == "omni":
@@ -263,6 +278,24 @@ def _cell_text(values: list[float]) -> str:
     return f"{100 * median:.1f} ± {100 * spread:.1f} (n={len(values)})"
 
 
+def paired_differences(table: dict) -> list[tuple[str, str, list[tuple[str, float]]]]:
+    """(fraction, method, [(seed, F1 - baseline F1)]) for every method and seed that has a
+    baseline of the same seed."""
+    out = []
+    for key in sorted(table.get("by_seed", {}), key=float):
+        row = table["by_seed"][key]
+        base = row.get("baseline", {})
+        for method, per_seed in sorted(row.items()):
+            if method == "baseline":
+                continue
+            diffs = [
+                (seed, f1 - base[seed]) for seed, f1 in sorted(per_seed.items()) if seed in base
+            ]
+            if diffs:
+                out.append((key, method, diffs))
+    return out
+
+
 def markdown_tables(table: dict, spec: GridSpec) -> str:
     lines = [
         f"F1 (%) under the standard protocol on the held-out val split; median over seeds ± half "
@@ -276,9 +309,23 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
         row = table["fractions"][key]
         lines.append(
             f"| {float(key) * 100:g} % | "
-            + " | ".join(_cell_text(row.get(m, [])) for m in spec.methods)
+            + " | ".join(_cell_text(row.get(table_key(m), [])) for m in spec.methods)
             + " |"
         )
+    paired = paired_differences(table)
+    if paired:
+        lines += [
+            "",
+            "Difference to the baseline in F1 points, paired by seed (every method of a seed "
+            "continues the same pretrained checkpoint, so this removes the pretraining spread):",
+            "",
+            "| labelled | method | per seed | mean |",
+            "|---|---|---|---|",
+        ]
+        for key, method, diffs in paired:
+            text = ", ".join(f"s{seed}: {100 * d:+.1f}" for seed, d in diffs)
+            mean = 100 * sum(d for _, d in diffs) / len(diffs)
+            lines.append(f"| {float(key) * 100:g} % | {method} | {text} | {mean:+.1f} |")
     if table["omni"]:
         lines += [
             "",
@@ -305,7 +352,7 @@ def plot_fractions(table: dict, spec: GridSpec, path: Path) -> None:
     for method in spec.methods:
         xs, ys = [], []
         for key in fractions:
-            values = table["fractions"][key].get(method)
+            values = table["fractions"][key].get(table_key(method))
             if values:
                 xs.append(100 * float(key))
                 ys.append(100 * statistics.median(values))

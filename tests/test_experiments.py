@@ -12,6 +12,7 @@ from omnipq.experiments import (
     dataset_folders,
     grid_cells,
     load_grid,
+    paired_differences,
     selected_cells,
     summarize,
 )
@@ -89,8 +90,11 @@ def test_summary_groups_f1_by_row_and_method():
         ],
         spec,
     )
-    assert table["fractions"]["0.1"] == {"supervised": [0.2, 0.3], "qmt_gmf": [0.4]}
+    assert table["fractions"]["0.1"] == {"baseline": [0.2, 0.3], "qmt_gmf": [0.4]}
     assert table["omni"] == {"labelled_only": [0.1], "qmt_gmf": [0.2]}
+    # qmt_gmf ran only with seed 0: paired with seed 0's baseline (0.4 - 0.2).
+    [(fraction, method, diffs)] = paired_differences(table)
+    assert (fraction, method) == ("0.1", "qmt_gmf") and diffs == [("0", pytest.approx(0.2))]
     json.dumps(table)
 
 
@@ -114,4 +118,4 @@ def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch):
     assert run_experiment(args) == 0  # finished cells are skipped
     assert [p.stat().st_mtime for p in results] == stamps
     table = json.loads((tmp_path / "semi.json").read_text())
-    assert set(table["fractions"]["0.5"]) == {"supervised", "qmt_gmf"}
+    assert set(table["fractions"]["0.5"]) == {"baseline", "qmt_gmf"}
