@@ -95,6 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--data", required=True)
     evaluate.add_argument("--score-threshold", type=float, default=None)
     evaluate.add_argument("--nms-iou", type=float, default=None)
+    evaluate.add_argument(
+        "--weights",
+        choices=("auto", "student", "teacher"),
+        default="auto",
+        help="auto: the EMA teacher when the checkpoint has one (as the training's evaluation)",
+    )
     evaluate.set_defaults(run=_handler("omnipq.training.predict:run_eval"))
 
     score = commands.add_parser("score", help="score a predictions file against a labelled dataset")
@@ -123,6 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--only", default=None, help="run only cells whose name contains this")
     experiment.add_argument("--max-hours", type=float, default=2.0)
     experiment.add_argument("--summarize", action="store_true", help="only write the tables")
+    experiment.add_argument(
+        "--students",
+        action="store_true",
+        help="score the student weights of finished cells that had a teacher, then the tables",
+    )
     experiment.set_defaults(run=_handler("omnipq.experiments:run_experiment"))
     return parser
 

@@ -223,15 +223,62 @@ def run_cell(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Path) -> 
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2, default=float))
     tmp.replace(path)
+    if cell.setting != "pretrain":
+        evaluate_student(out / cell.name)
+    return result
+
+
+STUDENT_EVAL = "student_eval.json"
+
+
+def evaluate_student(cell_dir: Path) -> dict | None:
+    """Score the student weights of a finished cell whose run had an EMA teacher (the grid's
+    own number is the teacher's) and store them beside ``result.json``; None without one.
+
+    The teacher averages the students of the whole continuation, so while the model is
+    still improving it lags the student: both numbers are kept to tell the two apart.
+    """
+    from omnipq.data.store import read_folder
+    from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
+    from omnipq.training.predict import evaluate_model
+
+    checkpoint = cell_dir / "checkpoint.pt"
+    if not checkpoint.exists() or not checkpoint_has_teacher(checkpoint):
+        return None
+    model, config = load_model_for_inference(checkpoint, "cpu", "student")
+    scans = [s for s in read_folder(config.data.val).scans if s.walls is not None]
+    scans.sort(key=lambda s: s.scan_id)
+    if config.data.max_val_scans > 0:
+        scans = scans[: config.data.max_val_scans]
+    result = evaluate_model(model, scans, config.model, config.eval).as_dict()
+    path = cell_dir / STUDENT_EVAL
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(path)
     return result
 
 
 def load_results(out: Path) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(out.glob("*/result.json"))]
+    """Every finished cell's ``result.json``, with ``student_eval`` added where stored."""
+    results = []
+    for path in sorted(out.glob("*/result.json")):
+        result = json.loads(path.read_text())
+        student = path.parent / STUDENT_EVAL
+        if student.exists():
+            result["student_eval"] = json.loads(student.read_text())
+        results.append(result)
+    return results
 
 
 def final_f1(result: dict, key: str = "f1") -> float:
     return float(result["summary"]["final_eval"][key])
+
+
+def _student_f1(result: dict) -> float | None:
+    if result["method"] == "supervised":
+        return final_f1(result)
+    student = result.get("student_eval")
+    return None if student is None else float(student["f1"])
 
 
 def table_key(method: str) -> str:
@@ -249,6 +296,9 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
         "ablations": {},
         "strict": {"fractions": {}},
         "by_seed": {},  # fraction -> method -> seed -> F1, for differences paired by seed
+        # The same cells scored with the student weights (the baseline has no teacher: its
+        # own F1); only cells whose student was scored (``evaluate_student``).
+        "student": {"fractions": {}, "omni": {}},
     }
     for r in results:
         if r["setting"] == "semi":
@@ -258,11 +308,18 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
             strict.setdefault(name, []).append(final_f1(r, "strict_f1"))
             by_seed = table["by_seed"].setdefault(key, {}).setdefault(name, {})
             by_seed[str(r["seed"])] = final_f1(r)
+            student = _student_f1(r)
+            if student is not None:
+                row = table["student"]["fractions"].setdefault(key, {})
+                row.setdefault(name, []).append(student)
         elif r["setting"] == "pretrain":
             continue
         elif r["setting"] == "omni":
             name = "labelled_only" if r["method"] == "supervised" else r["method"]
             table["omni"].setdefault(name, []).append(final_f1(r))
+            student = _student_f1(r)
+            if student is not None:
+                table["student"]["omni"].setdefault(name, []).append(student)
         else:
             table["ablations"].setdefault(r["variant"], []).append(final_f1(r))
     table["num_steps"] = spec.num_steps
@@ -312,6 +369,23 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             + " | ".join(_cell_text(row.get(table_key(m), [])) for m in spec.methods)
             + " |"
         )
+    student = table.get("student", {})
+    if any(len(row) > 1 for row in student.get("fractions", {}).values()):
+        lines += [
+            "",
+            "The same cells scored with the student weights (the numbers above are the EMA "
+            "teacher's for qmt, gmf and qmt_gmf):",
+            "",
+            "| labelled | " + " | ".join(spec.methods) + " |",
+            "|---|" + "---|" * len(spec.methods),
+        ]
+        for key in sorted(student["fractions"], key=float):
+            row = student["fractions"][key]
+            lines.append(
+                f"| {float(key) * 100:g} % | "
+                + " | ".join(_cell_text(row.get(table_key(m), [])) for m in spec.methods)
+                + " |"
+            )
     paired = paired_differences(table)
     if paired:
         lines += [
@@ -333,7 +407,11 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             "",
         ]
         lines += ["| method | F1 |", "|---|---|"]
-        lines += [f"| {k} | {_cell_text(v)} |" for k, v in table["omni"].items()]
+        omni_student = table.get("student", {}).get("omni", {})
+        lines += [
+            f"| {k} | {_cell_text(v)} (student: {_cell_text(omni_student.get(k, []))}) |"
+            for k, v in table["omni"].items()
+        ]
     if table["ablations"]:
         lines += ["", f"Ablations at {spec.ablation_fraction * 100:g} % labels:", ""]
         lines += ["| variant | F1 |", "|---|---|"]
@@ -410,7 +488,13 @@ def run_experiment(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results_dir = out.parent
-    if not args.summarize:
+    if getattr(args, "students", False):
+        for cell in selected_cells(spec, args.only):
+            folder = out / cell.name
+            if (folder / "result.json").exists() and not (folder / STUDENT_EVAL).exists():
+                if evaluate_student(folder) is not None:
+                    log.info("scored the student of %s", cell.name)
+    elif not args.summarize:
         folders = ensure_datasets(spec)
         deadline = time.time() + args.max_hours * 3600
         for cell in selected_cells(spec, args.only):

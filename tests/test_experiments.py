@@ -83,7 +83,7 @@ def test_summary_groups_f1_by_row_and_method():
         [
             result("semi", "supervised", 0.1, 0, 0.2),
             result("semi", "supervised", 0.1, 1, 0.3),
-            result("semi", "qmt_gmf", 0.1, 0, 0.4),
+            {**result("semi", "qmt_gmf", 0.1, 0, 0.4), "student_eval": {"f1": 0.5}},
             result("pretrain", "supervised", 0.1, 0, 0.1),
             result("omni", "supervised", 1.0, 0, 0.1),
             result("omni", "qmt_gmf", 1.0, 0, 0.2),
@@ -92,6 +92,8 @@ def test_summary_groups_f1_by_row_and_method():
     )
     assert table["fractions"]["0.1"] == {"baseline": [0.2, 0.3], "qmt_gmf": [0.4]}
     assert table["omni"] == {"labelled_only": [0.1], "qmt_gmf": [0.2]}
+    # Student weights: the baseline's own F1 (no teacher), the stored student score otherwise.
+    assert table["student"]["fractions"]["0.1"] == {"baseline": [0.2, 0.3], "qmt_gmf": [0.5]}
     # qmt_gmf ran only with seed 0: paired with seed 0's baseline (0.4 - 0.2).
     [(fraction, method, diffs)] = paired_differences(table)
     assert (fraction, method) == ("0.1", "qmt_gmf") and diffs == [("0", pytest.approx(0.2))]

@@ -234,6 +234,17 @@ def test_cli_train_does_not_import_ray(dataset, tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["num_scans"] == 2 and result["num_gt"] == 8
+    assert result["weights"] == "teacher"  # auto: the EMA teacher, as the training's eval
+
+
+def test_checkpoint_has_teacher_only_for_runs_with_one(dataset, tmp_path):
+    from omnipq.training.checkpoint import checkpoint_has_teacher, save_checkpoint
+    from omnipq.training.state import build_train_state
+
+    for method, expected in (("supervised", False), ("qmt", True)):
+        path = tmp_path / f"{method}.pt"
+        save_checkpoint(path, build_train_state(job(dataset, tmp_path, method), "cpu"), {})
+        assert checkpoint_has_teacher(path) is expected
 
 
 def test_run_eval_rejects_unreadable_data(dataset, tmp_path):

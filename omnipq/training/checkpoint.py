@@ -145,6 +145,11 @@ def load_checkpoint(path: str | Path, state: TrainState) -> dict:
     return dict(payload.get("extra", {}))
 
 
+def checkpoint_has_teacher(path: str | Path) -> bool:
+    """Whether the checkpoint holds EMA teacher weights (a semi-supervised run's)."""
+    return read_checkpoint(Path(path), map_location="cpu").get("teacher") is not None
+
+
 def load_model_for_inference(
     path: str | Path, device: torch.device | str = "cpu", weights: str = "student"
 ) -> tuple[nn.Module, JobConfig]:

@@ -146,10 +146,13 @@ def run_predict(args: argparse.Namespace) -> int:
 def run_eval(args: argparse.Namespace) -> int:
     """``omnipq eval --checkpoint CK --data DIR``: prints the metric JSON (as ``omnipq score``)."""
     from omnipq.data.store import read_folder
-    from omnipq.training.checkpoint import load_model_for_inference
+    from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
     from omnipq.training.state import resolve_device
 
-    model, config = load_model_for_inference(args.checkpoint, resolve_device("auto"))
+    weights = getattr(args, "weights", "auto")
+    if weights == "auto":
+        weights = "teacher" if checkpoint_has_teacher(args.checkpoint) else "student"
+    model, config = load_model_for_inference(args.checkpoint, resolve_device("auto"), weights)
     eval_config = eval_config_from_args(config.eval, args)
     report = read_folder(args.data)
     if report.errors:
@@ -161,7 +164,7 @@ def run_eval(args: argparse.Namespace) -> int:
     unlabelled = sum(s.walls is None for s in report.scans)
     result = evaluate_model(model, report.scans, config.model, eval_config)
     result = dataclasses.replace(
-        result, extra={**result.extra, "num_unlabelled_skipped": unlabelled}
+        result, extra={**result.extra, "num_unlabelled_skipped": unlabelled, "weights": weights}
     )
     print(json.dumps(result.as_dict()))
     return 0
