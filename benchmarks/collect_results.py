@@ -15,6 +15,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 SECTIONS = [
     ("semi", "Semi- and omni-supervised experiments (Tables 1-5 in shape)"),
+    ("semi_analysis", "What the semi- and omni-supervised grid shows so far"),
     ("demo", "The demo run"),
     ("supervised", "Supervised learning curve (small model, 100 % labels)"),
     ("recipes", "Supervised recipe trials: corner loss and quality score target"),
