@@ -23,6 +23,7 @@ SECTIONS = [
     ("train_step", "Train step by method (local mode)"),
     ("gmf", "Gamma Mixture Filtering: batched fit vs per-quad scipy"),
     ("ray", "Ray service: Data streaming, DDP scaling, GMF pool"),
+    ("ray_notes", "Ray service: what changed"),
     ("synth", "Synthetic generator speed and statistics"),
     ("fps", "Farthest point sampling (preprocessing)"),
     ("metric", "Metric and store speed"),
