@@ -240,16 +240,14 @@ def evaluate_student(cell_dir: Path) -> dict | None:
     """
     from omnipq.data.store import read_folder
     from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
+    from omnipq.training.data import validation_scans
     from omnipq.training.predict import evaluate_model
 
     checkpoint = cell_dir / "checkpoint.pt"
     if not checkpoint.exists() or not checkpoint_has_teacher(checkpoint):
         return None
     model, config = load_model_for_inference(checkpoint, "cpu", "student")
-    scans = [s for s in read_folder(config.data.val).scans if s.walls is not None]
-    scans.sort(key=lambda s: s.scan_id)
-    if config.data.max_val_scans > 0:
-        scans = scans[: config.data.max_val_scans]
+    scans = validation_scans(read_folder(config.data.val).scans, config.data)
     result = evaluate_model(model, scans, config.model, config.eval).as_dict()
     path = cell_dir / STUDENT_EVAL
     tmp = path.with_suffix(".tmp")
@@ -353,6 +351,16 @@ def paired_differences(table: dict) -> list[tuple[str, str, list[tuple[str, floa
     return out
 
 
+def _fraction_rows(fractions: dict, spec: GridSpec) -> list[str]:
+    """One markdown row per label fraction: each method's F1 over seeds."""
+    return [
+        f"| {float(key) * 100:g} % | "
+        + " | ".join(_cell_text(fractions[key].get(table_key(m), [])) for m in spec.methods)
+        + " |"
+        for key in sorted(fractions, key=float)
+    ]
+
+
 def markdown_tables(table: dict, spec: GridSpec) -> str:
     lines = [
         f"F1 (%) under the standard protocol on the held-out val split; median over seeds ± half "
@@ -362,13 +370,7 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
         "| labelled | " + " | ".join(spec.methods) + " |",
         "|---|" + "---|" * len(spec.methods),
     ]
-    for key in sorted(table["fractions"], key=float):
-        row = table["fractions"][key]
-        lines.append(
-            f"| {float(key) * 100:g} % | "
-            + " | ".join(_cell_text(row.get(table_key(m), [])) for m in spec.methods)
-            + " |"
-        )
+    lines += _fraction_rows(table["fractions"], spec)
     student = table.get("student", {})
     if any(len(row) > 1 for row in student.get("fractions", {}).values()):
         lines += [
@@ -379,13 +381,7 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             "| labelled | " + " | ".join(spec.methods) + " |",
             "|---|" + "---|" * len(spec.methods),
         ]
-        for key in sorted(student["fractions"], key=float):
-            row = student["fractions"][key]
-            lines.append(
-                f"| {float(key) * 100:g} % | "
-                + " | ".join(_cell_text(row.get(table_key(m), [])) for m in spec.methods)
-                + " |"
-            )
+        lines += _fraction_rows(student["fractions"], spec)
     paired = paired_differences(table)
     if paired:
         lines += [

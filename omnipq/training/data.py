@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import logging
 import zlib
+from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from omnipq.config import JobConfig
+from omnipq.config import DataConfig, JobConfig
 from omnipq.data.batch import collate_scans
 from omnipq.data.preprocess import (
     ensure_normals,
@@ -138,6 +139,17 @@ def uses_gmf(method: str) -> bool:
     return method in ("gmf", "qmt_gmf")
 
 
+def validation_scans(scans: Sequence[Scan], data: DataConfig) -> list[Scan]:
+    """The scans a run is validated on: the labelled ones, presampled as in training, by id,
+    the first ``data.max_val_scans`` of them (0: all). Every evaluation of a run's
+    checkpoints uses this, so their numbers compare."""
+    val = sorted(
+        (presample(s, data.presample_points) for s in scans if s.walls is not None),
+        key=lambda s: s.scan_id,
+    )
+    return val[: data.max_val_scans] if data.max_val_scans > 0 else val
+
+
 def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
     """Read train / unlabelled / val through the store and apply the label split.
 
@@ -183,12 +195,7 @@ def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
     if data.val:
         report = read_folder(data.val, progress=progress)
         bad += report.errors
-        val_scans = sorted(
-            (presample(s, data.presample_points) for s in report.scans if s.walls is not None),
-            key=lambda s: s.scan_id,
-        )
-        if data.max_val_scans > 0:
-            val_scans = val_scans[: data.max_val_scans]
+        val_scans = validation_scans(report.scans, data)
     return LocalData(tuple(labelled), tuple(unlabelled), tuple(val_scans), tuple(bad))
 
 
