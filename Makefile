@@ -13,9 +13,10 @@ setup:
 demo: setup
 	@bash scripts/demo.sh
 
-# Everything CI runs: the fast suite, then the slow and the Ray/S3 integration tests.
+# Everything CI runs: lint, the fast suite, then the slow and the Ray/S3 integration tests.
 # pytest exits 5 when a selection collects nothing; that is not a failure here.
 test: setup
+	@$(VENV)/bin/ruff check -q omnipq tests benchmarks && $(VENV)/bin/ruff format -q --check omnipq tests benchmarks
 	@$(PYTEST) -q -m "not slow and not ray" ; rc=$$?; [ $$rc -eq 5 ] && rc=0; [ $$rc -eq 0 ] || exit $$rc
 	@$(PYTEST) -q -m "slow or ray" ; rc=$$?; [ $$rc -eq 5 ] && rc=0; exit $$rc
 

@@ -159,7 +159,8 @@ def bench_train(config) -> list[tuple[str, float, float]]:
         c = replace(
             config,
             run=replace(config.run, name=f"bench-train-{workers}w-{os.getpid()}"),
-            # The same CPU share per worker in both runs (2 x 0.75 + the 0.25 GMF actor fill 2 CPUs).
+            # The same CPU share per worker in both runs
+            # (2 x 0.75 + the 0.25 GMF actor fill 2 CPUs).
             ray=replace(config.ray, num_workers=workers, cpus_per_worker=0.75),
         )
         # The pools are preprocessed before the timed run, so no data task competes with the

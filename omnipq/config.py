@@ -169,7 +169,9 @@ class LossConfig:
     score_weight: float = 0.5
     # assignment: the reference (positive seeds are walls); quality: a positive's score target
     # is the quality of its own predicted quad, 1 - worst corner error / (2 quality_tolerance),
-    # so a score above 0.5 means "all corners within quality_tolerance" (the metric's test).
+    # so a score above 0.5 means "all corners within quality_tolerance" (the metric's test);
+    # matched: one-to-one, per GT wall only its closest positive quad is a score positive and
+    # its other positives are score negatives (losses.supervised.one_to_one_positives).
     score_target: str = "assignment"
     quality_tolerance: float = 0.4
     # Weight of the mean corner distance (L1 in metres, either corner order), 0 in the
@@ -406,9 +408,9 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError(
             f"loss.assignment: {config.loss.assignment!r} is not center, center_xy or surface"
         )
-    if config.loss.score_target not in ("assignment", "quality"):
+    if config.loss.score_target not in ("assignment", "quality", "matched"):
         raise ConfigError(
-            f"loss.score_target: {config.loss.score_target!r} is not assignment or quality"
+            f"loss.score_target: {config.loss.score_target!r} is not assignment, quality or matched"
         )
     if config.loss.quality_tolerance <= 0 or config.loss.corner_weight < 0:
         raise ConfigError("loss.quality_tolerance must be > 0 and loss.corner_weight >= 0")

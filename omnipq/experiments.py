@@ -68,6 +68,9 @@ class GridSpec:
     num_arkit_train: int
     num_arkit_val: int
     overrides: dict = field(default_factory=dict)
+    # The learning rates of every cell that continues a pretrain checkpoint, as a multiple
+    # of the base job's: 1.0 restarts the cosine schedule at the pretraining rates.
+    continuation_lr_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,7 @@ def load_grid(path: str | Path) -> GridSpec:
         num_arkit_train=int(data.get("num_arkit_train", 200)),
         num_arkit_val=int(data.get("num_arkit_val", 50)),
         overrides=values.get("overrides", {}),
+        continuation_lr_scale=float(grid.get("continuation_lr_scale", 1.0)),
     )
 
 
@@ -198,7 +202,28 @@ def cell_overrides(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Pat
     overrides = merge_dicts(overrides, spec.overrides)
     if cell.variant:
         overrides = merge_dicts(overrides, ABLATIONS[cell.variant][1])
+    if cell.setting != "pretrain" and spec.pretrain_steps > 0 and spec.continuation_lr_scale != 1:
+        optim = load_config(spec.base_job, overrides).optim
+        scale = spec.continuation_lr_scale
+        overrides = merge_dicts(
+            overrides, {"optim": {"lr": optim.lr * scale, "decoder_lr": optim.decoder_lr * scale}}
+        )
     return overrides
+
+
+def stale_keys(stored: dict, current: dict, prefix: str = "") -> list[str]:
+    """The dotted config keys whose values differ between a finished cell and its spec now.
+
+    Keys of only one side are not compared: a field added to the config since the cell ran
+    has a default that keeps the old behaviour."""
+    keys = []
+    for key in sorted(set(stored) & set(current)):
+        a, b = stored.get(key), current.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            keys += stale_keys(a, b, f"{prefix}{key}.")
+        elif a != b and not (isinstance(a, list | tuple) and list(a) == list(b or [])):
+            keys.append(prefix + key)
+    return keys
 
 
 def run_cell(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Path) -> dict:
@@ -494,8 +519,23 @@ def run_experiment(args) -> int:
         folders = ensure_datasets(spec)
         deadline = time.time() + args.max_hours * 3600
         for cell in selected_cells(spec, args.only):
-            if (out / cell.name / "result.json").exists():
-                log.info("skip %s (finished)", cell.name)
+            done = out / cell.name / "result.json"
+            if done.exists():
+                stored = json.loads(done.read_text())["config"]
+                current = config_to_dict(
+                    load_config(spec.base_job, cell_overrides(cell, spec, folders, out))
+                )
+                changed = stale_keys(stored, current)
+                if changed:
+                    # Never overwrite a finished cell: a grid with other settings needs its
+                    # own --out folder.
+                    log.error(
+                        "skip %s: finished with another config (%s differ); use another --out",
+                        cell.name,
+                        ", ".join(changed),
+                    )
+                else:
+                    log.info("skip %s (finished)", cell.name)
                 continue
             if time.time() > deadline:
                 log.info("time budget of this sitting is spent; rerun to continue")

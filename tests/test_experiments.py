@@ -14,6 +14,7 @@ from omnipq.experiments import (
     load_grid,
     paired_differences,
     selected_cells,
+    stale_keys,
     summarize,
 )
 
@@ -49,6 +50,32 @@ def test_overrides_select_data_and_start_point(tmp_path):
         pretrain["train"]["num_steps"] == spec.pretrain_steps
         and "init_checkpoint" not in pretrain["train"]
     )
+
+
+def test_continuation_lr_scale_sets_the_rates_of_continuations_only(tmp_path):
+    from dataclasses import replace
+
+    from omnipq.config import load_config
+
+    spec = load_grid(ROOT / "benchmarks/grids/priority.toml")
+    base = load_config(spec.base_job).optim
+    scaled = replace(spec, continuation_lr_scale=0.1)
+    folders = dataset_folders(spec)
+    omni = cell_overrides(Cell("omni", "qmt_gmf", 1.0, 0), scaled, folders, tmp_path)
+    assert omni["optim"]["lr"] == pytest.approx(0.1 * base.lr)
+    assert omni["optim"]["decoder_lr"] == pytest.approx(0.1 * base.decoder_lr)
+    pretrain = cell_overrides(Cell("pretrain", "supervised", 1.0, 0), scaled, folders, tmp_path)
+    assert "optim" not in pretrain
+    assert "optim" not in cell_overrides(Cell("omni", "qmt_gmf", 1.0, 0), spec, folders, tmp_path)
+
+
+def test_stale_keys_names_changed_values_only():
+    stored = {"optim": {"lr": 0.002, "decoder_lr": 0.001}, "data": {"weights": [0.4, 0.6]}}
+    current = {"optim": {"lr": 0.0002, "decoder_lr": 0.001}, "data": {"weights": (0.4, 0.6)}}
+    assert stale_keys(stored, current) == ["optim.lr"]
+    # A field added to the config since the cell ran is not a change.
+    assert stale_keys(stored, {**current, "loss": {"corner_weight": 0.0}}) == ["optim.lr"]
+    assert stale_keys(stored, stored) == []
 
 
 def test_only_keeps_the_pretrain_cells_it_needs():
@@ -101,7 +128,7 @@ def test_summary_groups_f1_by_row_and_method():
 
 
 @pytest.mark.slow
-def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch):
+def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch, caplog):
     import argparse
 
     from omnipq.experiments import run_experiment
@@ -119,5 +146,12 @@ def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch):
     stamps = [p.stat().st_mtime for p in results]
     assert run_experiment(args) == 0  # finished cells are skipped
     assert [p.stat().st_mtime for p in results] == stamps
+    # The same cells under other settings are never overwritten: they are named and skipped.
+    changed = tmp_path / "changed.toml"
+    changed.write_text(grid.read_text().replace("[grid]", "[grid]\ncontinuation_lr_scale = 0.5"))
+    with caplog.at_level("ERROR", logger="omnipq.experiments"):
+        assert run_experiment(argparse.Namespace(**{**vars(args), "grid": str(changed)})) == 0
+    assert [p.stat().st_mtime for p in results] == stamps
+    assert "optim.lr" in caplog.text and "use another --out" in caplog.text
     table = json.loads((tmp_path / "semi.json").read_text())
     assert set(table["fractions"]["0.5"]) == {"baseline", "qmt_gmf"}

@@ -15,6 +15,7 @@ from omnipq.losses.supervised import (
     corner_errors,
     layout_loss,
     normal_loss,
+    one_to_one_positives,
     quad_quality,
     score_loss,
     size_loss,
@@ -277,3 +278,43 @@ def test_layout_loss_corner_weight_adds_the_mean_corner_distance():
     # Quality target: the worst corner is 1 m > 2 x 0.4 m, so the target is 0 (a negative).
     quality = layout_loss(output, walls, mask, labelled, LossConfig(score_target="quality"))
     assert quality.score.item() == pytest.approx(0.4 * math.log(2), rel=1e-5)
+
+
+def test_one_to_one_positives_match_a_per_wall_loop():
+    # Independent reference: for every (scan, wall) a Python loop over the proposals.
+    gen = torch.Generator().manual_seed(3)
+    worst = torch.rand(3, 40, generator=gen).round(decimals=1)  # many exact ties
+    positive = torch.rand(3, 40, generator=gen) < 0.6
+    wall_index = torch.randint(0, 5, (3, 40), generator=gen)
+    got = one_to_one_positives(worst, positive, wall_index, 5)
+    expected = torch.zeros_like(positive)
+    for b in range(3):
+        for g in range(5):
+            candidates = [q for q in range(40) if positive[b, q] and wall_index[b, q] == g]
+            if candidates:
+                best = min(candidates, key=lambda q: (worst[b, q].item(), q))
+                expected[b, best] = True
+    assert torch.equal(got, expected)
+
+
+def test_matched_score_target_by_hand():
+    # Two proposals on one wall: the first quad is exact, the second 1 m off along x.
+    # Matched: the first is the score positive, the second a score negative; with zero
+    # logits each CE is log 2, weighted 0.6 and 0.4, over 2 proposals.
+    walls = torch.tensor([[wall(0, 0, 1, 1, 0, 2, 2)]])
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    proposal_xyz = torch.tensor([[[0.0, 0, 1], [0.1, 0, 1]]])
+    head = _head(
+        [[[0.0, 0, 1], [1.0, 0, 1]]],
+        [[[1.0, 0, 0], [1.0, 0, 0]]],
+        [[[2.0, 2], [2.0, 2]]],
+        [[[0.0, 0], [0.0, 0]]],
+    )
+    output = LayoutOutput(heads=(head,), seed_xyz=proposal_xyz, proposal_xyz=proposal_xyz)
+    labelled = torch.tensor([True])
+    matched = layout_loss(output, walls, mask, labelled, LossConfig(score_target="matched"))
+    assert matched.score.item() == pytest.approx((0.6 + 0.4) * math.log(2) / 2, rel=1e-5)
+    plain = layout_loss(output, walls, mask, labelled, CONFIG)
+    assert plain.score.item() == pytest.approx(0.6 * math.log(2), rel=1e-5)
+    # The geometry terms do not depend on the score target.
+    assert matched.center.item() == pytest.approx(plain.center.item(), rel=1e-6)

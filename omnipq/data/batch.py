@@ -55,7 +55,9 @@ def collate_scans(scans: list[Scan]) -> Batch:
         raise ValueError("collate_scans: empty list")
     num_points = {s.num_points for s in scans}
     if len(num_points) != 1:
-        raise ValueError(f"collate_scans: scans have different sizes {sorted(num_points)}; sample first")
+        raise ValueError(
+            f"collate_scans: scans have different sizes {sorted(num_points)}; sample first"
+        )
     num_walls = max(1, max((0 if s.walls is None else len(s.walls)) for s in scans))
     num_walls = min(num_walls, MAX_WALLS)
     walls = np.zeros((len(scans), num_walls, WALL_DIM), np.float32)

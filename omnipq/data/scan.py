@@ -85,7 +85,8 @@ def validate_scan(scan: Scan) -> Scan:
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise ScanError(
-            source, f"'points' has {int(bad.sum())} rows with NaN/inf (first at row {int(np.argmax(bad))})"
+            source,
+            f"'points' has {int(bad.sum())} rows with NaN/inf (first at row {int(np.argmax(bad))})",
         )
     n = points.shape[0]
     colors = scan.colors
@@ -107,11 +108,14 @@ def validate_scan(scan: Scan) -> Scan:
             raise ScanError(source, "'normals' are not finite unit vectors")
     walls = scan.walls
     if walls is not None:
-        walls = _check_array(source, "walls", walls, WALL_DIM, ("f",)).astype(np.float32, copy=False)
+        walls = _check_array(source, "walls", walls, WALL_DIM, ("f",))
+        walls = walls.astype(np.float32, copy=False)
         if not np.isfinite(walls).all():
             raise ScanError(source, "'walls' has NaN/inf values")
         if walls.shape[0] > MAX_WALLS:
-            raise ScanError(source, f"'walls' has {walls.shape[0]} rows, at most {MAX_WALLS} allowed")
+            raise ScanError(
+                source, f"'walls' has {walls.shape[0]} rows, at most {MAX_WALLS} allowed"
+            )
         normal = walls[:, 3:6].astype(np.float64)
         norm = np.linalg.norm(normal, axis=1)
         off = np.abs(norm - 1.0) > UNIT_TOLERANCE
@@ -121,7 +125,9 @@ def validate_scan(scan: Scan) -> Scan:
         tilted = np.abs(normal[:, 2]) > HORIZONTAL_TOLERANCE
         if tilted.any():
             i = int(np.argmax(tilted))
-            raise ScanError(source, f"wall {i} has a non-horizontal normal (n_z = {normal[i, 2]:.4f})")
+            raise ScanError(
+                source, f"wall {i} has a non-horizontal normal (n_z = {normal[i, 2]:.4f})"
+            )
         if (walls[:, 6:8] <= 0).any():
             raise ScanError(source, "'walls' has a non-positive width or height")
     return replace(scan, points=points, colors=colors, normals=normals, walls=walls)

@@ -17,7 +17,8 @@ SIZE = slice(6, 8)
 
 # Corner signs (along t, along z) in the fixed order.
 _CORNER_SIGNS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
-# Corner i of a quad with normal -n is corner MIRRORED_CORNER_ORDER[i] of the same quad with normal n.
+# Corner i of a quad with normal -n is corner MIRRORED_CORNER_ORDER[i] of the same quad
+# with normal n.
 MIRRORED_CORNER_ORDER = (1, 0, 3, 2)
 
 

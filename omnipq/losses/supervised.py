@@ -32,12 +32,14 @@ class Assignment(NamedTuple):
         positive: (B, Q) bool, nearest GT centre closer than ``positive_radius``.
         negative: (B, Q) bool, farther than ``negative_radius`` (or no GT wall at all).
         distance: (B, Q) distance to the nearest GT centre (inf without GT walls).
+        wall_index: (B, Q) long, index of that nearest GT wall (0 without GT walls).
     """
 
     target: torch.Tensor
     positive: torch.Tensor
     negative: torch.Tensor
     distance: torch.Tensor
+    wall_index: torch.Tensor
 
 
 class SupervisedLoss(NamedTuple):
@@ -80,7 +82,9 @@ def assign_targets(
         positive = (nearest < config.positive_radius) & use
         negative = (nearest > config.negative_radius) & use
     target = torch.gather(walls, 1, index.unsqueeze(-1).expand(-1, -1, walls.shape[-1]))
-    return Assignment(target=target, positive=positive, negative=negative, distance=nearest)
+    return Assignment(
+        target=target, positive=positive, negative=negative, distance=nearest, wall_index=index
+    )
 
 
 def seed_to_wall_distance(points: torch.Tensor, walls: torch.Tensor) -> torch.Tensor:
@@ -163,6 +167,30 @@ def corner_errors(head: QuadPrediction, target: torch.Tensor) -> tuple[torch.Ten
     return chosen.mean(-1), chosen.amax(-1)
 
 
+def one_to_one_positives(
+    worst_corner: torch.Tensor, positive: torch.Tensor, wall_index: torch.Tensor, num_walls: int
+) -> torch.Tensor:
+    """Per GT wall, the one positive proposal whose quad is closest to it (worst corner).
+
+    (B, Q) errors, (B, Q) bool, (B, Q) long, G -> (B, Q) bool with at most one True per
+    (scan, wall); on an exact tie the lowest proposal index wins. This is the score target
+    of ``score_target = "matched"``: the standard metric rewards every accurate duplicate
+    but NMS cannot remove duplicates that differ along the wall, so the score should single
+    out one proposal per wall and push its duplicates down.
+    """
+    batch, queries = worst_corner.shape
+    cost = worst_corner.detach().masked_fill(~positive, float("inf"))
+    best = cost.new_full((batch, num_walls), float("inf"))
+    best = best.scatter_reduce(1, wall_index, cost, reduce="amin")
+    candidate = positive & (cost == best.gather(1, wall_index))
+    # Ties: the first candidate per wall, by the smallest proposal index.
+    order = torch.arange(queries, device=cost.device).expand(batch, -1)
+    order = torch.where(candidate, order, torch.full_like(order, queries))
+    first = torch.full((batch, num_walls), queries, device=cost.device, dtype=order.dtype)
+    first = first.scatter_reduce(1, wall_index, order, reduce="amin")
+    return candidate & (order == first.gather(1, wall_index))
+
+
 def quad_quality(worst_corner: torch.Tensor, tolerance: float) -> torch.Tensor:
     """(B, Q) worst corner error -> (B, Q) quality in [0, 1], 0.5 exactly at ``tolerance``."""
     return (1.0 - worst_corner.detach() / (2.0 * tolerance)).clamp(0.0, 1.0)
@@ -202,14 +230,18 @@ def head_loss(head: QuadPrediction, assignment: Assignment, config: LossConfig) 
     target = assignment.target
     mean_corner, worst_corner = corner_errors(head, target)
     quality = None
+    score_positive, score_negative = assignment.positive, assignment.negative
     if config.score_target == "quality":
         quality = quad_quality(worst_corner, config.quality_tolerance)
+    elif config.score_target == "matched":
+        # The other positives of a wall become score negatives; geometry still uses them all.
+        num_walls = int(assignment.wall_index.max()) + 1 if assignment.wall_index.numel() else 1
+        score_positive = one_to_one_positives(
+            worst_corner, assignment.positive, assignment.wall_index, num_walls
+        )
+        score_negative = assignment.negative | (assignment.positive & ~score_positive)
     score = score_loss(
-        head.score_logits,
-        assignment.positive,
-        assignment.negative,
-        config.score_class_weights,
-        quality,
+        head.score_logits, score_positive, score_negative, config.score_class_weights, quality
     )
     center = center_loss(head.center, target[..., 0:3], assignment.positive)
     normal = normal_loss(head.normal, target[..., 3:6], assignment.positive)

@@ -1,4 +1,7 @@
-"""What the training loops tell a monitoring backend (Prometheus locally, Ray metrics in workers)."""
+"""What the training loops tell a monitoring backend.
+
+Prometheus in the local mode, Ray metrics in the workers.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +11,9 @@ from omnipq.training.records import StepMetrics
 
 
 class MetricsSink(Protocol):
-    def observe_step(self, metrics: StepMetrics, step_seconds: float, data_wait_seconds: float) -> None:
+    def observe_step(
+        self, metrics: StepMetrics, step_seconds: float, data_wait_seconds: float
+    ) -> None:
         """After every optimizer step."""
 
     def observe_checkpoint(self, seconds: float) -> None:
@@ -21,7 +26,9 @@ class MetricsSink(Protocol):
 class NullSink:
     """The sink used when monitoring is off."""
 
-    def observe_step(self, metrics: StepMetrics, step_seconds: float, data_wait_seconds: float) -> None:
+    def observe_step(
+        self, metrics: StepMetrics, step_seconds: float, data_wait_seconds: float
+    ) -> None:
         pass
 
     def observe_checkpoint(self, seconds: float) -> None:
