@@ -88,6 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--output", required=True, help="predictions JSON")
     predict.add_argument("--score-threshold", type=float, default=None)
     predict.add_argument("--nms-iou", type=float, default=None)
+    predict.add_argument(
+        "--refine-steps",
+        type=int,
+        default=None,
+        help="refit the kept walls to the scan's points N times (0: off; default: the job's)",
+    )
     predict.set_defaults(run=_handler("omnipq.training.predict:run_predict"))
 
     evaluate = commands.add_parser("eval", help="predict and score a labelled dataset")
@@ -95,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--data", required=True)
     evaluate.add_argument("--score-threshold", type=float, default=None)
     evaluate.add_argument("--nms-iou", type=float, default=None)
+    evaluate.add_argument(
+        "--refine-steps",
+        type=int,
+        default=None,
+        help="refit the kept walls to the scan's points N times (0: off; default: the job's)",
+    )
     evaluate.add_argument(
         "--weights",
         choices=("auto", "student", "teacher"),

@@ -195,6 +195,9 @@ class SemiConfig:
     gmf_num_candidates: int = 10000
     gmf_min_points: int = 300
     gmf_num_size_samples: int = 16  # K_s
+    # How a quad is re-estimated from its kept points: quantile (Sec. III-B: mean, quantile
+    # sizes) or extent (their robust extent, semi.gmf.extent_quads_from_points).
+    gmf_size_rule: str = "quantile"
     gmf_async: bool = False  # True: refits come from the pool, keyed by scan and teacher step
     unlabelled_per_batch: int = 0  # 0: same as the labelled batch size
 
@@ -207,6 +210,10 @@ class EvalConfig:
     score_threshold: float = 0.5
     corner_tolerance: float = 0.4
     wall_thickness: float = 0.1
+    # Refit every kept prediction to the scan's own points this many times before scoring
+    # (0: the model's quads as they are). The refit is the GMF filter with the extent rule
+    # (training.predict.refine_predictions); the protocol's NMS then runs again.
+    refine_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -416,6 +423,10 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError("loss.quality_tolerance must be > 0 and loss.corner_weight >= 0")
     if config.loss.negative_radius < config.loss.positive_radius:
         raise ConfigError("loss.negative_radius must be at least loss.positive_radius")
+    if config.semi.gmf_size_rule not in ("quantile", "extent"):
+        raise ConfigError(
+            f"semi.gmf_size_rule: {config.semi.gmf_size_rule!r} is not 'quantile' or 'extent'"
+        )
     if config.semi.gmf_filter not in ("mixture", "fixed"):
         raise ConfigError(
             f"semi.gmf_filter: {config.semi.gmf_filter!r} is not 'mixture' or 'fixed'"

@@ -11,8 +11,10 @@ import torch
 from scipy import stats
 
 from omnipq.config import SemiConfig
+from omnipq.evaluation.metric import corner_distance_matrix
 from omnipq.semi.gmf import (
     GammaMixtureFit,
+    extent_quads_from_points,
     fit_gamma_mixture,
     fixed_epsilon_keep_mask,
     hybrid_point_quad_metric,
@@ -20,6 +22,7 @@ from omnipq.semi.gmf import (
     mixture_threshold,
     refine_quads,
     refine_quads_from_points,
+    refine_walls_iteratively,
     select_quad_to_refine,
     weighted_gamma_mle,
 )
@@ -466,3 +469,91 @@ def test_refinement_on_real_scannet_walls():
     # Furniture against a wall can pull one centre off the plane; on average the plane improves.
     before, after = np.mean(plane_errors, axis=0)
     assert after < 0.8 * before, plane_errors
+
+
+def _numpy_extent(points, normals, trim):
+    """The extent rule in float64 numpy: mean horizontal normal, trimmed ends, median depth."""
+    n = normals.sum(0)
+    n[2] = 0
+    n /= np.linalg.norm(n)
+    t = np.array([n[1], -n[0], 0.0])
+    along, across, z = points @ t, points @ n, points[:, 2]
+    q = lambda v, p: np.quantile(v, p, method="nearest")  # noqa: E731
+    start, end, bottom, top = q(along, trim), q(along, 1 - trim), q(z, trim), q(z, 1 - trim)
+    center = n * q(across, 0.5) + t * (start + end) / 2
+    center[2] = (bottom + top) / 2
+    return np.concatenate([center, n, [end - start, top - bottom]])
+
+
+def test_extent_rule_matches_numpy_and_ignores_the_rest():
+    rng = np.random.default_rng(11)
+    points = rng.uniform([-1, -3, 0], [1, 3, 3], (2, 501, 3))
+    normals = rng.normal([0.6, 0.8, 0], 0.2, (2, 501, 3))
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    keep = rng.random((2, 501)) < 0.7
+    quads = torch.tensor(rng.normal(size=(2, 8)), dtype=torch.float32)
+    got = extent_quads_from_points(
+        torch.tensor(points), torch.tensor(normals), torch.tensor(keep), quads, trim=0.05
+    )
+    for i in range(2):
+        expected = _numpy_extent(points[i][keep[i]], normals[i][keep[i]], 0.05)
+        np.testing.assert_allclose(got[i].numpy(), expected, atol=1e-5)
+    # Nothing kept: the input quad comes back.
+    none = extent_quads_from_points(
+        torch.tensor(points[:1]), torch.tensor(normals[:1]), torch.zeros(1, 501).bool(), quads[:1]
+    )
+    torch.testing.assert_close(none, quads[:1])
+
+
+def test_extent_rule_is_not_biased_by_uneven_coverage():
+    # A 4 m wall whose left half holds 4x the points of its right half (a wall half hidden
+    # behind furniture looks like this): the extent rule still spans it, Sec. III-B's mean
+    # centre and quantile width do not.
+    rng = np.random.default_rng(5)
+    y = np.concatenate([rng.uniform(-2, 0, 4000), rng.uniform(0, 2, 1000)])
+    points = np.stack([np.zeros_like(y), y, rng.uniform(0, 2.5, y.size)], 1)[None]
+    normals = np.tile([1.0, 0.0, 0.0], (1, y.size, 1))
+    keep = torch.ones(1, y.size, dtype=torch.bool)
+    quad = torch.tensor(TRUE_WALL[None], dtype=torch.float64)
+    args = torch.tensor(points), torch.tensor(normals), keep, quad
+    extent = extent_quads_from_points(*args)[0].numpy()
+    paper = refine_quads_from_points(*args, 16, torch.Generator().manual_seed(0))[0].numpy()
+    # The 2 % trimmed at each end cost more length on the sparse side: 0.08 m off centre.
+    assert abs(extent[1]) < 0.1 and abs(extent[6] - 4.0) < 0.3
+    assert abs(paper[1]) > 0.5  # the mean is pulled 0.6 m to the dense half
+
+
+def _worst_corner(quad, wall=TRUE_WALL) -> float:
+    return float(corner_distance_matrix(np.asarray(quad)[None], wall[None])[0, 0])
+
+
+def test_iterative_refit_grows_a_short_quad_to_its_wall():
+    # A prediction on TRUE_WALL that covers only half of it, shifted along it: its corners
+    # are ~1 m off. Each refit takes in the wall points just past its edges.
+    rng = np.random.default_rng(3)
+    points, normals = _room_points(rng)
+    short = TRUE_WALL.copy()
+    short[1], short[6] = 0.6, 2.0
+    config = SemiConfig(gmf_size_rule="extent")
+    refit = lambda steps: refine_walls_iteratively(  # noqa: E731
+        torch.tensor(points, dtype=torch.float32),
+        torch.tensor(normals, dtype=torch.float32),
+        torch.tensor(short[None], dtype=torch.float32),
+        config,
+        steps,
+    )[0].numpy()
+    # The quad's far end is 1.6 m short of the wall's: it grows by the 0.5 m reach per step.
+    errors = [_worst_corner(refit(steps)) for steps in (0, 1, 2, 5)]
+    assert errors[0] > errors[1] > errors[2] > errors[3]
+    assert errors[3] < 0.2  # within the metric's 0.4 m with room to spare
+    # A quad overshooting the wall shrinks back to its points in one step.
+    long = TRUE_WALL.copy()
+    long[6] = 5.5
+    config_long = refine_walls_iteratively(
+        torch.tensor(points, dtype=torch.float32),
+        torch.tensor(normals, dtype=torch.float32),
+        torch.tensor(long[None], dtype=torch.float32),
+        config,
+        1,
+    )[0].numpy()
+    assert _worst_corner(long) > 0.7 and _worst_corner(config_long) < 0.2

@@ -17,7 +17,7 @@ import torch
 # importable under pytest's default rootdir-based import mode).
 from test_train_step import box_room, tiny_config  # noqa: E402
 
-from omnipq.config import JobConfig, config_to_dict, load_config, parse_overrides
+from omnipq.config import EvalConfig, JobConfig, config_to_dict, load_config, parse_overrides
 from omnipq.data.store import read_folder, write_scan
 from omnipq.evaluation.predictions import read_predictions, score_predictions
 from omnipq.training.checkpoint import load_model_for_inference
@@ -235,6 +235,9 @@ def test_cli_train_does_not_import_ray(dataset, tmp_path):
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["num_scans"] == 2 and result["num_gt"] == 8
     assert result["weights"] == "teacher"  # auto: the EMA teacher, as the training's eval
+    # The same scans, weights and presampling as the run's own final validation.
+    for key in ("tp", "num_pred", "num_gt", "f1"):
+        assert result[key] == summary["final_eval"][key], key
 
 
 def test_checkpoint_has_teacher_only_for_runs_with_one(dataset, tmp_path):
@@ -263,3 +266,33 @@ def test_run_eval_rejects_unreadable_data(dataset, tmp_path):
             )
         )
     assert callable(run_train)
+
+
+def test_refit_puts_shortened_predictions_back_on_their_walls():
+    # Predictions = the GT walls of synthetic rooms cut to 60 % of their width and slid
+    # 0.3 m along: no corner is within the metric's 0.4 m. The refit to the scan's points
+    # must bring many of them back (not all: a door gap wider than the 0.5 m reach stops a
+    # quad growing); 0 steps leaves them as they are. Rooms 1-6: room 0's scan stops below
+    # the ceiling, where the refit puts the top at the highest point (a known limit).
+    from omnipq.data.synth import generate_room, scan_rng
+    from omnipq.evaluation.metric import evaluate_layouts
+    from omnipq.geometry.quads import quad_tangent
+    from omnipq.training.predict import refine_predictions
+
+    scans = [generate_room("scannet", scan_rng(21, i), f"room{i}") for i in range(1, 7)]
+    config = EvalConfig(refine_steps=5)
+    shortened = {}
+    for scan in scans:
+        walls = scan.walls.astype(np.float64)
+        cut = walls.copy()
+        cut[:, 0:3] += 0.3 * quad_tangent(walls[:, 3:6])
+        cut[:, 6] *= 0.6
+        shortened[scan.scan_id] = np.concatenate([cut, np.full((len(cut), 1), 0.9)], 1)
+    truth = {s.scan_id: s.walls for s in scans}
+    before = evaluate_layouts(shortened, truth, config)
+    kept = {s.scan_id: refine_predictions(s, shortened[s.scan_id], config) for s in scans}
+    after = evaluate_layouts(kept, truth, config)
+    off = {s.scan_id: refine_predictions(s, shortened[s.scan_id], EvalConfig()) for s in scans}
+    assert all(np.array_equal(off[k], shortened[k]) for k in off)
+    assert before.recall == 0 and after.recall > 0.45, (before, after)
+    assert after.precision > 0.45

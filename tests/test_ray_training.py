@@ -43,6 +43,24 @@ def smoke_config(tmp: Path, name: str, *overrides: str):
     return config
 
 
+def evaluate_like_cli(checkpoint: Path, data: str) -> dict:
+    """`omnipq eval --checkpoint CHECKPOINT --data DATA`, its counts and F1."""
+    import argparse
+    import contextlib
+    import io
+
+    from omnipq.training.predict import run_eval
+
+    printed = io.StringIO()
+    args = argparse.Namespace(
+        checkpoint=str(checkpoint), data=data, score_threshold=None, nms_iou=None, weights="auto"
+    )
+    with contextlib.redirect_stdout(printed):
+        assert run_eval(args) == 0
+    result = json.loads(printed.getvalue().strip().splitlines()[-1])
+    return {key: result[key] for key in ("tp", "num_pred", "num_gt", "f1", "weights")}
+
+
 @pytest.fixture(scope="module")
 def two_nodes():
     from ray.cluster_utils import Cluster
@@ -80,6 +98,10 @@ def test_two_node_fit_teacher_identical_and_resume(two_nodes, workdir):
     history = [json.loads(line) for line in (ckpt / "metrics.jsonl").read_text().splitlines()]
     assert [row["step"] for row in history] == [3, 6]
     assert np.isfinite(m["loss"]) and summary.eval["num_scans"] > 0
+    # The driver's score of the reported checkpoint is what `omnipq eval` prints for it.
+    assert evaluate_like_cli(ckpt / "state.pt", config.data.val) == {
+        key: summary.eval[key] for key in ("tp", "num_pred", "num_gt", "f1", "weights")
+    }
 
     # Same name, more steps: resumes at 6 with the checkpoint's student AND teacher.
     resumed = run_training(

@@ -332,17 +332,17 @@ def build_trainer(config: JobConfig, ledger, datasets: dict):
 
 
 def evaluate_checkpoint(config: JobConfig, checkpoint) -> dict:
-    """Layout metric of the checkpoint's teacher (else student) on ``data.val``."""
+    """Layout metric of the checkpoint's teacher (else student) on ``data.val``, the scans
+    chosen by :func:`omnipq.training.data.validation_scans`."""
     from omnipq.data.store import read_folder
     from omnipq.training.checkpoint import load_model_for_inference
+    from omnipq.training.data import validation_scans
     from omnipq.training.predict import evaluate_model
 
     if not config.data.val:
         return {}
-    report = read_folder(config.data.val)
-    scans = sorted((s for s in report.scans if s.walls is not None), key=lambda s: s.scan_id)
-    if config.data.max_val_scans > 0:
-        scans = scans[: config.data.max_val_scans]
+    # The same selection and presampling as the local mode, so Ray and local runs compare.
+    scans = validation_scans(read_folder(config.data.val).scans, config.data)
     if not scans:
         return {}
     weights = "teacher" if uses_teacher(config.semi.method) else "student"

@@ -91,6 +91,24 @@ class Refinement(NamedTuple):
     threshold: torch.Tensor
 
 
+class KeptPoints(NamedTuple):
+    """The filter's verdict on each quad's candidate points.
+
+    Fields:
+        points: (M, K, 3) the candidates (the K nearest points by the hybrid metric).
+        normals: (M, K, 3) their normals, turned into the quad normal's hemisphere.
+        keep: (M, K) bool, the points the filter assigns to the quad.
+        threshold: (M,) the metric threshold used (see :class:`Refinement`).
+        fit_ok: (M,) bool, a non-degenerate mixture fit (always True for the fixed filter).
+    """
+
+    points: torch.Tensor
+    normals: torch.Tensor
+    keep: torch.Tensor
+    threshold: torch.Tensor
+    fit_ok: torch.Tensor
+
+
 # --------------------------------------------------------------------------- metric
 
 
@@ -495,6 +513,57 @@ def refine_quads_from_points(
     return refined.to(quads.dtype)
 
 
+# Share of kept points ignored at each end of a wall by the extent rule: stray points
+# (clutter touching the wall, the next wall's edge) must not stretch it.
+EXTENT_TRIM = 0.02
+
+
+def extent_quads_from_points(
+    points: torch.Tensor,
+    normals: torch.Tensor,
+    keep: torch.Tensor,
+    quads: torch.Tensor,
+    trim: float = EXTENT_TRIM,
+) -> torch.Tensor:
+    """Quads spanning the kept points: the robust extent rule (an alternative to Sec. III-B).
+
+    The normal is the normalised horizontal mean of the kept normals (as Sec. III-B); the
+    wall spans the ``trim`` to ``1 - trim`` quantiles of the kept points along the tangent
+    and in z, and sits at their median distance along the normal. Unlike the mean and the
+    quantile sizes, this does not assume the points cover the quad uniformly: furniture in
+    front of a wall and the unscanned band under the ceiling move the mean and shrink the
+    quantile sizes, but not the ends.
+
+    Args:
+        points: (M, N, 3); normals (M, N, 3) oriented like the quads; keep (M, N) bool;
+        quads: (M, 8), returned unchanged where nothing is kept.
+    Returns:
+        (M, 8) in the dtype of ``quads``.
+    """
+    dtype = torch.float64
+    pts, fallback = points.to(dtype), quads.to(dtype)
+    count = keep.sum(1)  # (M,)
+    normal = (keep.to(dtype)[..., None] * normals.to(dtype)).sum(1)
+    normal[:, 2] = 0.0
+    length = torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
+    normal = torch.where(length > 1e-9, normal / length.clamp(min=1e-12), fallback[:, 3:6])
+    tangent = _horizontal_axis(normal)
+
+    def quantile(values: torch.Tensor, q: float) -> torch.Tensor:  # (M, N) -> (M,)
+        padded = torch.where(keep, values, torch.full_like(values, torch.inf))
+        return _masked_quantile_sorted(padded.sort(dim=1).values, count, q)
+
+    along = (pts * tangent[:, None, :]).sum(-1)
+    across = (pts * normal[:, None, :]).sum(-1)
+    start, end = quantile(along, trim), quantile(along, 1.0 - trim)
+    bottom, top = quantile(pts[..., 2], trim), quantile(pts[..., 2], 1.0 - trim)
+    center = normal * quantile(across, 0.5)[:, None] + tangent * ((start + end) / 2)[:, None]
+    center[:, 2] = (bottom + top) / 2
+    refined = torch.cat([center, normal, (end - start)[:, None], (top - bottom)[:, None]], dim=1)
+    refined = torch.where((count > 0)[:, None], refined, fallback)
+    return refined.to(quads.dtype)
+
+
 def _nearest_candidates(
     metric: HybridMetric, points, normals, point_mask, num_candidates
 ) -> tuple[HybridMetric, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -520,27 +589,22 @@ def _nearest_candidates(
     )
 
 
-def refine_quads(
+def filter_quad_points(
     points: torch.Tensor,
     normals: torch.Tensor,
     point_mask: torch.Tensor | None,
     quads: torch.Tensor,
     config: SemiConfig,
-    generator: torch.Generator | None = None,
-) -> Refinement:
-    """The whole GMF step for M teacher quads: metric, candidates, fit, filter, re-estimation.
+) -> KeptPoints:
+    """The filtering half of GMF for M quads: metric, nearest candidates, fit, keep mask.
 
     Args:
         points: (M, N, 3) scan points per quad (the same scan repeated, or different scans).
         normals: (M, N, 3) unit point normals.
         point_mask: (M, N) bool real points (False = padding); None = all.
-        quads: (M, 8) teacher quads.
+        quads: (M, 8) quads ``[c, n, w, h]``.
         config: ``gmf_num_candidates`` (the nearest points by the hybrid metric that enter the
-            fit), ``gmf_filter`` (mixture | fixed), ``gmf_epsilon``, ``gmf_min_points``,
-            ``gmf_num_size_samples``.
-        generator: the size quantiles' tau, on the points' device.
-    Returns:
-        :class:`Refinement`.
+            fit), ``gmf_filter`` (mixture | fixed), ``gmf_epsilon``.
     """
     if point_mask is None:
         point_mask = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
@@ -569,12 +633,72 @@ def refine_quads(
             fit_ok = torch.ones_like(keep[:, 0])
         case other:
             raise ValueError(f"gmf_filter must be 'mixture' or 'fixed', got {other!r}")
-    refined = refine_quads_from_points(
-        points, normals, keep, quads, config.gmf_num_size_samples, generator
-    )
-    num_kept = keep.sum(1)
-    valid = (num_kept >= config.gmf_min_points) & fit_ok & torch.isfinite(refined).all(1)
-    return Refinement(quads=refined, valid=valid, num_kept=num_kept, threshold=threshold)
+    return KeptPoints(points, normals, keep, threshold, fit_ok)
+
+
+def refine_quads(
+    points: torch.Tensor,
+    normals: torch.Tensor,
+    point_mask: torch.Tensor | None,
+    quads: torch.Tensor,
+    config: SemiConfig,
+    generator: torch.Generator | None = None,
+) -> Refinement:
+    """The whole GMF step for M teacher quads: :func:`filter_quad_points`, then the quad
+    re-estimated from the kept points by ``config.gmf_size_rule``.
+
+    Args:
+        points, normals, point_mask, quads: as :func:`filter_quad_points`.
+        config: the filter's settings, ``gmf_size_rule`` (quantile: Sec. III-B,
+            :func:`refine_quads_from_points`; extent: :func:`extent_quads_from_points`),
+            ``gmf_min_points``, ``gmf_num_size_samples``.
+        generator: the size quantiles' tau, on the points' device.
+    Returns:
+        :class:`Refinement`.
+    """
+    kept = filter_quad_points(points, normals, point_mask, quads, config)
+    if config.gmf_size_rule == "extent":
+        refined = extent_quads_from_points(kept.points, kept.normals, kept.keep, quads)
+    else:
+        refined = refine_quads_from_points(
+            kept.points, kept.normals, kept.keep, quads, config.gmf_num_size_samples, generator
+        )
+    num_kept = kept.keep.sum(1)
+    valid = (num_kept >= config.gmf_min_points) & kept.fit_ok & torch.isfinite(refined).all(1)
+    return Refinement(quads=refined, valid=valid, num_kept=num_kept, threshold=kept.threshold)
+
+
+def refine_walls_iteratively(
+    points: torch.Tensor,
+    normals: torch.Tensor,
+    quads: torch.Tensor,
+    config: SemiConfig,
+    steps: int,
+    reach: float = 0.5,
+) -> torch.Tensor:
+    """Predicted walls of one scan refitted to its points ``steps`` times.  -> (P, 8).
+
+    Each step filters the points of every quad grown by ``reach`` metres past each edge and
+    replaces the quad by the refit (``config.gmf_size_rule``) where it is valid. Without the
+    reach, Eq. (6) charges a wall point just past the quad's end its overshoot, which the
+    tight "belongs" component of a clean wall (~0.05 m) rejects: a short quad would grow by
+    centimetres per step. With it, a quad whose end is within ``reach`` of the wall's end
+    finds that end in one step, and one that overshoots shrinks back to the points.
+
+    Args:
+        points: (N, 3); normals: (N, 3) unit (any sign); quads: (P, 8); config: as
+            :func:`refine_quads`.
+    """
+    if quads.shape[0] == 0:
+        return quads
+    points = points.expand(quads.shape[0], -1, -1)
+    normals = normals.expand(quads.shape[0], -1, -1)
+    for _ in range(steps):
+        grown = quads.clone()
+        grown[:, 6:8] += 2.0 * reach
+        refinement = refine_quads(points, normals, None, grown, config)
+        quads = torch.where(refinement.valid[:, None], refinement.quads, quads)
+    return quads
 
 
 def select_quad_to_refine(

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from omnipq.config import EvalConfig, ModelConfig
+from omnipq.config import EvalConfig, ModelConfig, SemiConfig
 from omnipq.data.batch import collate_scans
 from omnipq.data.scan import Scan
 from omnipq.training.records import EvalResult
@@ -26,6 +26,13 @@ log = logging.getLogger(__name__)
 # Inference samples every scan with this seed, so a prediction is reproducible.
 PREDICT_SEED = 0
 POINT_CLOUD_SUFFIXES = (".ply", ".pcd")
+# The test-time refit: scans are subsampled (seeded by scan id) to REFINE_POINTS and the
+# mixture is fitted to each quad's nearest quarter of them, with the extent rule. Fixed
+# rather than the run's semi settings, which are sized for the model's sampled views. Chosen
+# on 10 demo val scans (candidates 1024 / 2048 / 4096 / 6000 / 10000 of 16384 points gave
+# F1 0.25 / 0.38 / 0.43 / 0.42 / 0.29 at 5 steps; benchmarks/results/refine.md).
+REFINE_POINTS = 16384
+REFINE_FILTER = SemiConfig(gmf_size_rule="extent", gmf_num_candidates=REFINE_POINTS // 4)
 
 
 def _device_of(model: nn.Module) -> torch.device:
@@ -61,14 +68,38 @@ def predict_raw(
     return out
 
 
+def refine_predictions(scan: Scan, kept: np.ndarray, eval_config: EvalConfig) -> np.ndarray:
+    """(P, 9) kept walls -> (P', 9) refitted ``eval_config.refine_steps`` times to the scan's
+    points (:func:`omnipq.semi.gmf.refine_walls_iteratively`, scores kept), then NMS again:
+    duplicates of one wall converge onto it and merge. A no-op for 0 steps."""
+    from omnipq.data.preprocess import ensure_normals
+    from omnipq.evaluation.metric import postprocess_quads
+    from omnipq.semi.gmf import refine_walls_iteratively
+    from omnipq.training.data import presample
+
+    if eval_config.refine_steps <= 0 or len(kept) == 0:
+        return kept
+    scan = ensure_normals(presample(scan, REFINE_POINTS))
+    quads = refine_walls_iteratively(
+        torch.from_numpy(scan.points).float(),
+        torch.from_numpy(scan.normals).float(),
+        torch.from_numpy(np.ascontiguousarray(kept[:, :8])).float(),
+        REFINE_FILTER,
+        eval_config.refine_steps,
+    )
+    refined = np.concatenate([quads.numpy(), kept[:, 8:9]], axis=1).astype(kept.dtype)
+    return postprocess_quads(refined, eval_config)
+
+
 def predict_scan(
     model: nn.Module, scan: Scan, model_config: ModelConfig, eval_config: EvalConfig
 ) -> np.ndarray:
-    """(P, 9) walls of one scan after NMS and the score threshold, highest score first."""
+    """(P, 9) walls of one scan after NMS and the score threshold (and the refit, when
+    ``eval_config.refine_steps`` > 0), highest score first."""
     from omnipq.evaluation.metric import postprocess_quads
 
     raw = predict_raw(model, [scan], model_config, batch_size=1)[scan.scan_id]
-    return postprocess_quads(raw, eval_config)
+    return refine_predictions(scan, postprocess_quads(raw, eval_config), eval_config)
 
 
 def evaluate_model(
@@ -84,18 +115,30 @@ def evaluate_model(
     labelled = [s for s in scans if s.walls is not None]
     if not labelled:
         raise ValueError("evaluate_model: no labelled scans to evaluate on")
+    from omnipq.evaluation.metric import postprocess_quads
+
     predictions = predict_raw(model, labelled, model_config, batch_size)
+    if eval_config.refine_steps > 0:
+        predictions = {
+            s.scan_id: refine_predictions(
+                s, postprocess_quads(predictions[s.scan_id], eval_config), eval_config
+            )
+            for s in labelled
+        }
     ground_truth = {s.scan_id: s.walls for s in labelled}
     return evaluate_layouts(predictions, ground_truth, eval_config)
 
 
 def eval_config_from_args(config: EvalConfig, args: argparse.Namespace) -> EvalConfig:
-    """``--score-threshold`` / ``--nms-iou`` override the checkpoint's eval section."""
+    """``--score-threshold`` / ``--nms-iou`` / ``--refine-steps`` override the checkpoint's
+    eval section."""
     changes = {}
     if getattr(args, "score_threshold", None) is not None:
         changes["score_threshold"] = float(args.score_threshold)
     if getattr(args, "nms_iou", None) is not None:
         changes["nms_iou"] = float(args.nms_iou)
+    if getattr(args, "refine_steps", None) is not None:
+        changes["refine_steps"] = int(args.refine_steps)
     return dataclasses.replace(config, **changes)
 
 
@@ -147,6 +190,7 @@ def run_eval(args: argparse.Namespace) -> int:
     """``omnipq eval --checkpoint CK --data DIR``: prints the metric JSON (as ``omnipq score``)."""
     from omnipq.data.store import read_folder
     from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
+    from omnipq.training.data import validation_scans
     from omnipq.training.state import resolve_device
 
     weights = getattr(args, "weights", "auto")
@@ -162,7 +206,10 @@ def run_eval(args: argparse.Namespace) -> int:
             f"{args.data}: {report.num_bad} unreadable scans (first: {path}: {problem})"
         )
     unlabelled = sum(s.walls is None for s in report.scans)
-    result = evaluate_model(model, report.scans, config.model, eval_config)
+    # Presampled as the training presampled its validation scans (all of them here), so a
+    # run's own validation and this command give the same numbers on the same folder.
+    scans = validation_scans(report.scans, dataclasses.replace(config.data, max_val_scans=0))
+    result = evaluate_model(model, scans, config.model, eval_config)
     result = dataclasses.replace(
         result, extra={**result.extra, "num_unlabelled_skipped": unlabelled, "weights": weights}
     )
