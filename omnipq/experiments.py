@@ -41,6 +41,8 @@ ABLATIONS = {
     # name: (method, overrides) -- Tables 3-5 of the paper
     "mt_plain": ("qmt", {"semi": {"qmt_plain": True}}),
     "gmf_fixed_epsilon": ("gmf", {"semi": {"gmf_filter": "fixed"}}),
+    # Not in the paper: GMF with the extent re-estimation (semi.gmf.extent_quads_from_points).
+    "gmf_extent": ("gmf", {"semi": {"gmf_size_rule": "extent"}}),
     "qmt_gmf_no_transforms": (
         "qmt_gmf",
         {"data": {"augment": {"flip": False, "rotate": False, "scale": False}}},

@@ -14,3 +14,5 @@ fi
 "$OMNIPQ" train --config jobs/demo.toml
 echo "== held-out evaluation (standard protocol, plus strict one-to-one F1) =="
 "$OMNIPQ" eval --checkpoint runs/demo/checkpoint.pt --data "$DATA/val"
+echo "== the same, each kept wall refitted 5 times to the scan's own points (--refine-steps) =="
+"$OMNIPQ" eval --checkpoint runs/demo/checkpoint.pt --data "$DATA/val" --refine-steps 5

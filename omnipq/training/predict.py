@@ -68,10 +68,13 @@ def predict_raw(
     return out
 
 
-def refine_predictions(scan: Scan, kept: np.ndarray, eval_config: EvalConfig) -> np.ndarray:
+def refine_predictions(
+    scan: Scan, kept: np.ndarray, eval_config: EvalConfig, refit: SemiConfig = REFINE_FILTER
+) -> np.ndarray:
     """(P, 9) kept walls -> (P', 9) refitted ``eval_config.refine_steps`` times to the scan's
-    points (:func:`omnipq.semi.gmf.refine_walls_iteratively`, scores kept), then NMS again:
-    duplicates of one wall converge onto it and merge. A no-op for 0 steps."""
+    points (:func:`omnipq.semi.gmf.refine_walls_iteratively` with the filter and size rule of
+    ``refit``, scores kept), then NMS again: duplicates of one wall converge onto it and
+    merge. A no-op for 0 steps."""
     from omnipq.data.preprocess import ensure_normals
     from omnipq.evaluation.metric import postprocess_quads
     from omnipq.semi.gmf import refine_walls_iteratively
@@ -84,7 +87,7 @@ def refine_predictions(scan: Scan, kept: np.ndarray, eval_config: EvalConfig) ->
         torch.from_numpy(scan.points).float(),
         torch.from_numpy(scan.normals).float(),
         torch.from_numpy(np.ascontiguousarray(kept[:, :8])).float(),
-        REFINE_FILTER,
+        refit,
         eval_config.refine_steps,
     )
     refined = np.concatenate([quads.numpy(), kept[:, 8:9]], axis=1).astype(kept.dtype)
@@ -108,8 +111,10 @@ def evaluate_model(
     model_config: ModelConfig,
     eval_config: EvalConfig,
     batch_size: int = 4,
+    refit: SemiConfig = REFINE_FILTER,
 ) -> EvalResult:
-    """The layout metric of ``model`` on the labelled ``scans`` (unlabelled ones are skipped)."""
+    """The layout metric of ``model`` on the labelled ``scans`` (unlabelled ones are skipped);
+    ``refit``: see :func:`refine_predictions`."""
     from omnipq.evaluation.metric import evaluate_layouts
 
     labelled = [s for s in scans if s.walls is not None]
@@ -121,7 +126,7 @@ def evaluate_model(
     if eval_config.refine_steps > 0:
         predictions = {
             s.scan_id: refine_predictions(
-                s, postprocess_quads(predictions[s.scan_id], eval_config), eval_config
+                s, postprocess_quads(predictions[s.scan_id], eval_config), eval_config, refit
             )
             for s in labelled
         }
