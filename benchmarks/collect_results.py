@@ -16,7 +16,7 @@ HERE = Path(__file__).resolve().parent
 SECTIONS = [
     ("semi", "Semi- and omni-supervised experiments (Tables 1-5 in shape)"),
     ("semi_analysis", "What the semi- and omni-supervised grid shows so far"),
-    ("semi_followups", "Semi/omni follow-ups: small-LR omni continuation, GMF with the extent rule"),
+    ("semi_followups", "Semi/omni follow-ups: omni continuation at a small LR, GMF extent rule"),
     ("demo", "The demo run"),
     ("supervised", "Supervised learning curve (small model, 100 % labels)"),
     ("refine", "Test-time refit of predicted walls to the scan's points"),
