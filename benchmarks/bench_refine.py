@@ -33,6 +33,14 @@ def main() -> None:
     parser.add_argument("--data", nargs="+", required=True, help="labelled folders")
     parser.add_argument("--steps", nargs="+", type=int, default=[0, 1, 3, 5])
     parser.add_argument("--out", default="benchmarks/results/refine.md")
+    parser.add_argument(
+        "--candidates",
+        nargs="*",
+        type=int,
+        default=[],
+        help="also the extent rule at the most steps with these gmf_num_candidates",
+    )
+    parser.add_argument("--num-scans", type=int, default=0, help="the first N scans only")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -41,9 +49,15 @@ def main() -> None:
     paper_rule = dataclasses.replace(REFINE_FILTER, gmf_size_rule="quantile")
     variants = [(f"extent rule, {n} steps" if n else "model", n, REFINE_FILTER) for n in args.steps]
     variants.append((f"Sec. III-B rule, {max(args.steps)} steps", max(args.steps), paper_rule))
+    for k in args.candidates:
+        refit = dataclasses.replace(REFINE_FILTER, gmf_num_candidates=k)
+        variants.append(
+            (f"extent rule, {max(args.steps)} steps, {k} candidates", max(args.steps), refit)
+        )
     rows = []
     for folder in args.data:
         scans = validation_scans(read_folder(folder).scans, config.data)
+        scans = scans[: args.num_scans] if args.num_scans else scans
         for name, steps, refit in variants:
             eval_config = dataclasses.replace(config.eval, refine_steps=steps)
             started = time.perf_counter()
@@ -59,7 +73,10 @@ def main() -> None:
         f"{time.strftime('%Y-%m-%d')}, {platform.machine()} CPU, one torch thread.",
         "",
         f"    python benchmarks/bench_refine.py {args.checkpoint} --data {' '.join(args.data)} "
-        f"--steps {' '.join(map(str, args.steps))}",
+        f"--steps {' '.join(map(str, args.steps))}"
+        + (f" --candidates {' '.join(map(str, args.candidates))}" if args.candidates else "")
+        + (f" --num-scans {args.num_scans}" if args.num_scans else "")
+        + f" --out {args.out}",
         "",
         "Standard metric (duplicates count, so recall can pass 1) and strict one-to-one F1.",
         "",

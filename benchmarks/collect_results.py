@@ -20,6 +20,7 @@ SECTIONS = [
     ("demo", "The demo run"),
     ("supervised", "Supervised learning curve (small model, 100 % labels)"),
     ("refine", "Test-time refit of predicted walls to the scan's points"),
+    ("refine_tuning", "Test-time refit: how its settings were chosen"),
     ("recipes", "Supervised recipe trials: corner loss and quality score target"),
     ("model", "Model: inference, FLOPs, FPS and ball query, training throughput"),
     ("train_step", "Train step by method (local mode)"),

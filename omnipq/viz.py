@@ -193,10 +193,19 @@ def load_scannet_sample(vert_npy: str | Path) -> tuple[Scan, np.ndarray]:
     return scan, labels == NYU40_WALL
 
 
-def _read_predictions(path: str) -> np.ndarray:
-    """JSON quads: a list of rows, ``{"quads": rows}`` or ``{scan_id: rows}`` (one scan)."""
+def _read_predictions(path: str, scan_id: str) -> np.ndarray:
+    """The scan's walls from a predictions file as ``omnipq predict`` writes it
+    (``{"scans": [{"scan_id", "walls"}]}``), or from bare JSON quads: a list of rows,
+    ``{"quads": rows}`` or ``{scan_id: rows}`` (one scan)."""
     with open(path) as f:
         data = json.load(f)
+    if isinstance(data, dict) and "scans" in data:
+        from omnipq.evaluation.predictions import predictions_from_json
+
+        by_scan = predictions_from_json(data, path)
+        if scan_id not in by_scan:
+            raise SystemExit(f"{path}: no predictions for scan {scan_id!r}")
+        return by_scan[scan_id]
     if isinstance(data, dict):
         data = data["quads"] if "quads" in data else next(iter(data.values()))
     if isinstance(data, dict) and "quads" in data:
@@ -226,7 +235,7 @@ def run_viz(args: argparse.Namespace) -> int:
         scan, mask = read_scan(args.input), None
     predicted = None
     if getattr(args, "predictions", None):
-        predicted = _read_predictions(args.predictions)
+        predicted = _read_predictions(args.predictions, scan.scan_id)
     if getattr(args, "checkpoint", None):
         predicted = _predict_with_checkpoint(args.checkpoint, scan)
     path = render_scan(scan, args.out, predicted=predicted, wall_point_mask=mask)

@@ -297,3 +297,10 @@ def test_cli_handlers_synth_then_viz(tmp_path, capsys):
     )
     assert run_viz(args) == 0
     assert mpimg.imread(tmp_path / "v.png").shape[0] > 300
+    # The file `omnipq predict` writes renders too.
+    from omnipq.evaluation.predictions import write_predictions
+
+    write_predictions(str(tmp_path / "predicted.json"), {scan.scan_id: pred})
+    args.predictions, args.out = str(tmp_path / "predicted.json"), str(tmp_path / "w.png")
+    assert run_viz(args) == 0
+    assert mpimg.imread(tmp_path / "w.png").shape[0] > 300

@@ -30,7 +30,7 @@ POINT_CLOUD_SUFFIXES = (".ply", ".pcd")
 # mixture is fitted to each quad's nearest quarter of them, with the extent rule. Fixed
 # rather than the run's semi settings, which are sized for the model's sampled views. Chosen
 # on 10 demo val scans (candidates 1024 / 2048 / 4096 / 6000 / 10000 of 16384 points gave
-# F1 0.25 / 0.38 / 0.43 / 0.42 / 0.29 at 5 steps; benchmarks/results/refine.md).
+# F1 0.25 / 0.38 / 0.43 / 0.42 / 0.29 at 5 steps; benchmarks/results/refine_tuning.md).
 REFINE_POINTS = 16384
 REFINE_FILTER = SemiConfig(gmf_size_rule="extent", gmf_num_candidates=REFINE_POINTS // 4)
 
