@@ -115,13 +115,11 @@ def evaluate_model(
 ) -> EvalResult:
     """The layout metric of ``model`` on the labelled ``scans`` (unlabelled ones are skipped);
     ``refit``: see :func:`refine_predictions`."""
-    from omnipq.evaluation.metric import evaluate_layouts
+    from omnipq.evaluation.metric import evaluate_layouts, postprocess_quads
 
     labelled = [s for s in scans if s.walls is not None]
     if not labelled:
         raise ValueError("evaluate_model: no labelled scans to evaluate on")
-    from omnipq.evaluation.metric import postprocess_quads
-
     predictions = predict_raw(model, labelled, model_config, batch_size)
     if eval_config.refine_steps > 0:
         predictions = {
