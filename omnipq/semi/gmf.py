@@ -464,6 +464,16 @@ def _sorted_masked_quantile_over_tau(
     return low_value + fraction * (high_value - low_value)
 
 
+def _kept_normal(normals: torch.Tensor, weights: torch.Tensor, quads: torch.Tensor) -> torch.Tensor:
+    """(M, N, 3) normals, (M, N, 1) weights, (M, 8) quads -> (M, 3) the normalised horizontal
+    weighted sum of the normals (walls are vertical)."""
+    normal = (weights * normals).sum(1)
+    normal[:, 2] = 0.0
+    length = torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
+    # Opposed kept normals can cancel; keep the quad's normal rather than divide by ~0.
+    return torch.where(length > 1e-9, normal / length.clamp(min=1e-12), quads[:, 3:6])
+
+
 def refine_quads_from_points(
     points: torch.Tensor,
     normals: torch.Tensor,
@@ -494,11 +504,7 @@ def refine_quads_from_points(
     weights = keep.to(dtype)[..., None]  # (M, N, 1)
     count = keep.sum(1)  # (M,)
     center = (weights * pts).sum(1) / count.clamp(min=1)[:, None].to(dtype)  # (M, 3)
-    normal = (weights * nrm).sum(1)
-    normal[:, 2] = 0.0
-    length = torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
-    # Opposed kept normals can cancel; keep the teacher's normal rather than divide by ~0.
-    normal = torch.where(length > 1e-9, normal / length.clamp(min=1e-12), fallback[:, 3:6])
+    normal = _kept_normal(nrm, weights, fallback)
     offset = pts - center[:, None, :]  # (M, N, 3)
     along_width = (offset * _horizontal_axis(normal)[:, None, :]).sum(-1).abs()  # (M, N)
     along_height = offset[..., 2].abs()
@@ -543,10 +549,7 @@ def extent_quads_from_points(
     dtype = torch.float64
     pts, fallback = points.to(dtype), quads.to(dtype)
     count = keep.sum(1)  # (M,)
-    normal = (keep.to(dtype)[..., None] * normals.to(dtype)).sum(1)
-    normal[:, 2] = 0.0
-    length = torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
-    normal = torch.where(length > 1e-9, normal / length.clamp(min=1e-12), fallback[:, 3:6])
+    normal = _kept_normal(normals.to(dtype), keep.to(dtype)[..., None], fallback)
     tangent = _horizontal_axis(normal)
 
     def quantile(values: torch.Tensor, q: float) -> torch.Tensor:  # (M, N) -> (M,)
