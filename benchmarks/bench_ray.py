@@ -1,11 +1,14 @@
 """Ray service throughput, each ratio measured side by side in one run.
 
 1. Ray Data streaming (read + decode + FPS views, into a Train worker) vs a plain local
-   loop over the same files (target >= 0.8).
-2. Per-worker training throughput, 2 Train workers vs 1 (0.5 CPU each; overhead <= 20 %).
+   loop over the same files, alternated and paired (target >= 0.8).
+2. Per-worker training throughput, 2 Train workers vs 1 (0.75 CPU each; overhead <= 20 %).
+   On 2 cores a lone worker also gets the idle core for Ray's own processes, so the 1-worker
+   run is measured twice: alone, and beside a task doing a worker's compute (no DDP), which
+   loads the cores as the 2-worker run does; the difference to that row is communication.
 3. GMF refits/s: actor pool with 1 and 2 actors vs the in-process refiner.
 
-    .venv/bin/python benchmarks/bench_ray.py [--quick] [--parts data,train,gmf]
+    .venv/bin/python benchmarks/bench_ray.py [--quick] [--parts data,train,gmf,split]
 """
 
 from __future__ import annotations
@@ -101,92 +104,214 @@ def _count_worker(loop_config: dict) -> None:
     from omnipq.distributed.data import CyclingShard
 
     shard = CyclingShard(ray.train.get_dataset_shard("labelled"), loop_config["batch_size"], True)
-    shard.next()  # pipeline start-up (task launch, first read) is not throughput
+    shard.next()  # the first row: task launch and the first read
     start = time.perf_counter()
-    count = 0
+    count, warm_start, warm_count = 0, None, 0
     while True:
         student, _ = shard.next()
-        if shard.epoch > 0:  # the next pass began: the first one (3 epochs) is complete
+        if shard.epoch > 0:  # the next pass began: the streamed one (all its epochs) is complete
             break
         count += student.size
-    seconds = time.perf_counter() - start
+        if warm_start is None and count >= loop_config["warmup_scans"]:
+            warm_start = time.perf_counter()  # the data workers are up: steady state from here
+        elif warm_start is not None:
+            warm_count += student.size
+    end = time.perf_counter()
     # Train keeps metrics only when they come with a checkpoint.
     with tempfile.TemporaryDirectory() as folder:
         Path(folder, "done").write_text("1")
         ray.train.report(
-            {"scans": count, "seconds": seconds},
+            {
+                "scans": count,
+                "seconds": end - start,
+                "steady_scans": warm_count,
+                "steady_seconds": end - warm_start,
+            },
             checkpoint=ray.train.Checkpoint.from_directory(folder),
         )
 
 
-def bench_data(config, paths: list[str]) -> list[tuple[str, float, float]]:
+def _stream_into_worker(config, paths: list[str]) -> tuple[float, float]:
+    """(scans/s over 4 streamed epochs incl. start-up, steady-state scans/s of epochs 2-4)."""
     import ray.train
     from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
-    from omnipq.distributed.data import prepare_row, scan_dataset
+    from omnipq.distributed.data import scan_dataset
 
-    k = config.model.num_points
-    start = time.perf_counter()
-    for path in paths:  # the plain loop: read, decode, sample two views
-        prepare_row({"bytes": Path(path).read_bytes(), "path": path}, k, 0, False, False)
-    rate_local = len(paths) / (time.perf_counter() - start)  # one epoch: no start-up to pay
-    # Three epochs in one streamed pass, as a training run streams them (build_datasets):
-    # the worker start-up and the first read are paid once, not per epoch.
-    ds = scan_dataset(paths, None, k, 0, False, False, config.ray, num_passes=3)
+    # Four epochs in one streamed pass, as a training run streams them (build_datasets):
+    # the worker start-up and the first read are paid once, not per epoch. The first epoch
+    # is the warm-up (Ray Data starts its task workers, each importing torch and open3d,
+    # while it runs); a real pool of thousands of scans streams at the steady-state rate.
+    ds = scan_dataset(
+        paths, None, config.model.num_points, 0, False, False, config.ray, num_passes=4
+    )
     with tempfile.TemporaryDirectory() as storage:
         trainer = TorchTrainer(
             _count_worker,
-            train_loop_config={"batch_size": 1},
+            train_loop_config={"batch_size": 1, "warmup_scans": len(paths)},
             scaling_config=ScalingConfig(num_workers=1, resources_per_worker={"CPU": 0.5}),
             run_config=RunConfig(storage_path=storage, name="bench-data"),
             datasets={"labelled": ds},
             dataset_config=ray.train.DataConfig(datasets_to_split="all"),
         )
-        result = trainer.fit()
-    rate_ray = result.metrics["scans"] / result.metrics["seconds"]
+        metrics = trainer.fit().metrics
+    return (
+        metrics["scans"] / metrics["seconds"],
+        metrics["steady_scans"] / metrics["steady_seconds"],
+    )
+
+
+def bench_data(config, paths: list[str], repeats: int) -> list[tuple[str, float, float]]:
+    """Local loop and Ray Data, alternated ``repeats`` times: this shared machine's speed
+    drifts by 1.5x within minutes, so each ratio pairs a local pass with the Ray run right
+    after it, and the rows give medians."""
+    from omnipq.distributed.data import prepare_row
+
+    k = config.model.num_points
+    local, total, steady = [], [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for path in paths:  # the plain loop: read, decode, sample two views
+            prepare_row({"bytes": Path(path).read_bytes(), "path": path}, k, 0, False, False)
+        local.append(len(paths) / (time.perf_counter() - start))  # one epoch: no start-up
+        rate_total, rate_steady = _stream_into_worker(config, paths)
+        total.append(rate_total)
+        steady.append(rate_steady)
+    local_a, total_a, steady_a = np.array(local), np.array(total), np.array(steady)
+    n = f"median of {repeats}"
     return [
-        ("local loop (read+decode+2 FPS views)", rate_local, 1.0),
-        ("Ray Data streaming into 1 Train worker", rate_ray, rate_ray / rate_local),
+        (f"local loop (read+decode+2 FPS views), {n}", float(np.median(local_a)), 1.0),
+        (
+            f"Ray Data into 1 Train worker, 4 epochs incl. start-up, {n} (ratio: median of pairs)",
+            float(np.median(total_a)),
+            float(np.median(total_a / local_a)),
+        ),
+        (
+            f"Ray Data into 1 Train worker, steady state (epochs 2-4), {n} "
+            "(ratio: median of pairs)",
+            float(np.median(steady_a)),
+            float(np.median(steady_a / local_a)),
+        ),
     ]
 
 
+def bench_split(config, paths: list[str], repeats: int) -> list[tuple[str, float, float]]:
+    """Where the streaming loses: the same 4-epoch dataset read in the driver directly, and
+    through ``streaming_split(1, equal=True)`` (what Train's DataConfig does), steady state."""
+    from omnipq.distributed.data import ViewsCollate, scan_dataset
+
+    def steady_rate(batches) -> float:
+        count, start, first = 0, None, 0
+        for _ in batches:
+            count += 1
+            if start is None and count >= len(paths):  # epoch 1 is the warm-up
+                start, first = time.perf_counter(), count
+        return (count - first) / (time.perf_counter() - start)
+
+    def dataset():
+        k = config.model.num_points
+        return scan_dataset(paths, None, k, 0, False, False, config.ray, num_passes=4)
+
+    direct, through = [], []
+    for _ in range(repeats):  # alternated and paired, as bench_data
+        direct.append(steady_rate(dataset().iter_batches(batch_size=1)))
+        split = dataset().streaming_split(1, equal=True)[0]
+        through.append(
+            steady_rate(
+                split.iter_torch_batches(
+                    batch_size=1, collate_fn=ViewsCollate(True), prefetch_batches=1
+                )
+            )
+        )
+    direct_a, through_a = np.array(direct), np.array(through)
+    n = f"median of {repeats}"
+    return [
+        (
+            f"Ray Data into the driver, iter_batches, steady state, {n}",
+            float(np.median(direct_a)),
+            1.0,
+        ),
+        (
+            f"Ray Data through streaming_split(1) into the driver, steady state, {n}",
+            float(np.median(through_a)),
+            float(np.median(through_a / direct_a)),
+        ),
+    ]
+
+
+def _busy_student(model_config, batch_size: int) -> None:
+    """The compute of one Train worker without its communication: forward + backward +
+    AdamW of the same model on random views, until cancelled."""
+    torch.set_num_threads(1)
+    from omnipq.model.pq_transformer import build_model
+
+    model = build_model(model_config)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    points = torch.rand(batch_size, model_config.num_points, 3) * 4
+    while True:
+        output = model(points)
+        loss = sum(t.float().mean() for head in output.heads for t in head)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+
 def bench_train(config) -> list[tuple[str, float, float]]:
+    """Per-worker steps/s: 1 worker alone, 1 worker beside a competitor doing a worker's
+    compute (so both runs load the cores alike), and 2 DDP workers."""
+    import ray
+
     from omnipq.distributed.trainer import run_training
 
-    rows, per_worker = [], {}  # workers -> (steps/s with data wait, compute-only steps/s)
-    for workers in (1, 2):
+    cpus = 0.75  # the same CPU share per worker (2 x 0.75 + the 0.25 GMF actor fill 2 CPUs)
+    per_worker = {}  # label -> (steps/s with data wait, compute-only steps/s)
+    for label, workers, competitor in (
+        ("1 worker", 1, False),
+        ("1 worker + 1 busy competitor", 1, True),
+        ("2 workers", 2, False),
+    ):
         c = replace(
             config,
-            run=replace(config.run, name=f"bench-train-{workers}w-{os.getpid()}"),
-            # The same CPU share per worker in both runs
-            # (2 x 0.75 + the 0.25 GMF actor fill 2 CPUs).
-            ray=replace(config.ray, num_workers=workers, cpus_per_worker=0.75),
+            run=replace(config.run, name=f"bench-train-{workers}w{int(competitor)}-{os.getpid()}"),
+            ray=replace(config.ray, num_workers=workers, cpus_per_worker=cpus),
         )
+        busy = None
+        if competitor:
+            busy = (
+                ray.remote(_busy_student)
+                .options(num_cpus=cpus)
+                .remote(config.model, config.train.batch_size)
+            )
         # The pools are preprocessed before the timed run, so no data task competes with the
         # workers for the cores: what remains is DDP communication and Ray's own overhead.
         summary = run_training(c, evaluate=False, materialize=True)
+        if busy is not None:
+            ray.cancel(busy, force=True)
         totals = summary.metrics["totals"]
-        per_worker[workers] = (
+        per_worker[label] = (
             totals["steps"] / (totals["step_s"] + totals["data_wait_s"]),
             totals["steps"] / totals["step_s"],
         )
-    for workers in (1, 2):
-        wall, compute = per_worker[workers]
+    rows = []
+    for label, (wall, compute) in per_worker.items():
         rows.append(
             (
-                f"train steps/s per worker (with data wait), {workers} worker(s)",
+                f"train steps/s per worker (with data wait), {label}",
                 wall,
-                wall / per_worker[1][0],
+                wall / per_worker["1 worker"][0],
             )
         )
         rows.append(
             (
-                f"train steps/s per worker (compute only), {workers} worker(s)",
+                f"train steps/s per worker (compute only), {label}",
                 compute,
-                compute / per_worker[1][1],
+                compute / per_worker["1 worker"][1],
             )
         )
+    two, loaded = per_worker["2 workers"], per_worker["1 worker + 1 busy competitor"]
+    rows.append(("2 workers vs 1 worker + competitor (with data wait)", two[0], two[0] / loaded[0]))
+    rows.append(("2 workers vs 1 worker + competitor (compute only)", two[1], two[1] / loaded[1]))
     return rows
 
 
@@ -194,6 +319,7 @@ def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--parts", default="data,train,gmf")
+    parser.add_argument("--out", default=str(RESULTS), help="markdown file for the table")
     args = parser.parse_args()
     torch.set_num_threads(1)  # Ray workers run single-threaded too (OMP_NUM_THREADS=1)
     import ray
@@ -224,7 +350,11 @@ def main() -> int:
     if "data" in parts:
         from omnipq.data.store import list_scan_paths
 
-        rows += bench_data(config, list_scan_paths(config.data.train))
+        rows += bench_data(config, list_scan_paths(config.data.train), 3 if args.quick else 5)
+    if "split" in parts:
+        from omnipq.data.store import list_scan_paths
+
+        rows += bench_split(config, list_scan_paths(config.data.train), 3 if args.quick else 5)
     if "train" in parts:
         rows += bench_train(config)
     if "gmf" in parts:
@@ -236,14 +366,15 @@ def main() -> int:
         f"machine: {platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
         f"ray {ray.__version__}, torch threads 1  ",
         "",
-        "| what | rate (scans or steps or refits / s) | ratio to the first row of its group |",
+        "| what | rate (scans or steps or refits / s) | ratio (to the first row of its group; "
+        "the last two train rows: to the loaded 1-worker row) |",
         "|---|---|---|",
         *[f"| {name} | {rate:.3f} | {ratio:.2f} |" for name, rate, ratio in rows],
     ]
     text = "\n".join(lines) + "\n"
     print(text)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(text)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
     return 0
 
 

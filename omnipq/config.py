@@ -245,6 +245,9 @@ class RayConfig:
     use_gpu: bool = False
     cpus_per_worker: float = 0.5
     cpus_per_data_task: float = 0.5
+    # Scan files per Ray Data block (one read + preprocess task each): fewer task launches
+    # and split-coordinator hops per scan; 1 gives the finest order at the block level.
+    scans_per_block: int = 4
     num_gmf_actors: int = 1
     cpus_per_gmf_actor: float = 0.25
     gmf_queue_size: int = 8
@@ -442,5 +445,7 @@ def validate_config(config: JobConfig) -> None:
         )
     if not config.model.set_abstraction:
         raise ConfigError("model.set_abstraction: at least one level is needed")
+    if config.ray.scans_per_block < 1:
+        raise ConfigError("ray.scans_per_block: must be at least 1")
     if config.model.d_model % config.model.num_heads:
         raise ConfigError("model.d_model must be divisible by model.num_heads")

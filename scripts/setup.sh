@@ -3,6 +3,7 @@
 # The one system library needed is libusb-1.0 (open3d's import links to it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+SELF=scripts/setup.sh
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 
@@ -19,13 +20,15 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
 fi
 
 stamp="$VENV/.omnipq-installed"
-if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ]; then
+if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ] && [ "$stamp" -nt "$SELF" ]; then
   exit 0
 fi
 [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
 "$VENV/bin/pip" install -q --upgrade pip
 # torch first, pinned: the CPU wheel; a bare 'torch' requirement would pull a multi-GB CUDA build.
 "$VENV/bin/pip" install -q torch==2.13.0
-"$VENV/bin/pip" install -q -e ".[dev]"
+# Named again beside the package: pip 26's resolver otherwise replaces the installed CPU
+# wheel by a newer CUDA build that the range also admits (seen: torch 2.14.1+cu130, 5 GB).
+"$VENV/bin/pip" install -q -e ".[dev]" torch==2.13.0
 touch "$stamp"
 echo "setup: $VENV ready"

@@ -105,7 +105,7 @@ def test_pool_bigger_than_object_store_streams(big_pool):
                 assert not np.array_equal(batch["student_points"], batch["teacher_points"])
             assert sorted(seen) == [f"scan{i:03d}" for i in range(NUM_GOOD)]
         # Several epochs in one streamed pass: every good scan once per epoch, bad files
-        # recorded once however often they are met.
+        # recorded once however often they are met, a bad file costing only its own row.
         two_epochs = scan_dataset(
             pools.labelled[:8],
             None,
@@ -113,7 +113,8 @@ def test_pool_bigger_than_object_store_streams(big_pool):
             base_seed=0,
             drop_walls=False,
             need_normals=False,
-            ray_config=RayConfig(cpus_per_data_task=0.5),
+            # Uneven blocks (3 + 3 + 2 files per epoch, bad files among them).
+            ray_config=RayConfig(cpus_per_data_task=0.5, scans_per_block=3),
             ledger=ledger,
             num_passes=2,
         )

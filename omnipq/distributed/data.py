@@ -242,7 +242,7 @@ def scan_dataset(
         # A new file order on every pass, without the all-to-all barrier of
         # randomize_block_order (which waits for every read before the first row).
         shuffle="files" if num_passes <= 1 else None,
-        override_num_blocks=max(1, len(files)),
+        override_num_blocks=max(1, -(-len(files) // max(1, ray_config.scans_per_block))),
         num_cpus=ray_config.cpus_per_data_task,
         **reader_kwargs,
     )
