@@ -488,16 +488,49 @@ def selected_cells(spec: GridSpec, only: str | None) -> list[Cell]:
     return [c for c in cells if c in wanted]
 
 
+def _lock_pid(path: Path) -> int | None:
+    try:
+        return int(path.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _lock_is_stale(path: Path) -> bool:
+    """True when the lock's pid runs no more (a lock being written, without a pid yet, is
+    not stale)."""
+    pid = _lock_pid(path)
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
+
+
 @contextlib.contextmanager
 def cell_lock(folder: Path):
-    """An exclusive lock file, so two sittings never train the same cell at once."""
+    """An exclusive lock file, so two sittings never train the same cell at once.
+
+    A lock left by a sitting that was killed (its pid no longer runs on this machine) is
+    taken over: the cell resumes from its last checkpoint."""
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "running.lock"
     try:
         handle = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
     except FileExistsError:
-        yield False
-        return
+        if not _lock_is_stale(path):
+            yield False
+            return
+        log.warning("%s: its sitting (pid %s) is gone; taking the cell over", path, _lock_pid(path))
+        path.unlink(missing_ok=True)
+        try:
+            handle = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:  # another sitting took it over first
+            yield False
+            return
     try:
         os.write(handle, f"{os.getpid()}\n".encode())
         os.close(handle)

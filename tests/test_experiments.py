@@ -1,6 +1,7 @@
 """The experiment grid: cell order and dependencies, locks, resumability, the tables."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -91,6 +92,27 @@ def test_lock_is_exclusive(tmp_path):
             assert first and not second
     with cell_lock(tmp_path / "cell") as again:
         assert again
+
+
+def test_lock_of_a_killed_sitting_is_taken_over(tmp_path):
+    import subprocess
+    import sys
+
+    folder = tmp_path / "cell"
+    folder.mkdir()
+    alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (folder / "running.lock").write_text(f"{alive.pid}\n")
+        with cell_lock(folder) as acquired:
+            assert not acquired  # its sitting still runs
+    finally:
+        alive.kill()
+        alive.wait()
+    # The same pid, now gone (reaped): the lock is stale and is taken over.
+    with cell_lock(folder) as acquired:
+        assert acquired
+        assert (folder / "running.lock").read_text().split()[0] == str(os.getpid())
+    assert not (folder / "running.lock").exists()
 
 
 def test_summary_groups_f1_by_row_and_method():
