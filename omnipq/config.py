@@ -198,6 +198,11 @@ class SemiConfig:
     # How a quad is re-estimated from its kept points: quantile (Sec. III-B: mean, quantile
     # sizes) or extent (their robust extent, semi.gmf.extent_quads_from_points).
     gmf_size_rule: str = "quantile"
+    # Refit steps per pseudo-label, each on the quad grown by gmf_reach metres past its edges
+    # (semi.gmf.refine_walls_iteratively; the test-time refit uses 5 and 0.5). 1 and 0: the
+    # paper's single refit, which can only shrink a quad, never grow it to its wall's end.
+    gmf_refit_steps: int = 1
+    gmf_reach: float = 0.0
     gmf_async: bool = False  # True: refits come from the pool, keyed by scan and teacher step
     unlabelled_per_batch: int = 0  # 0: same as the labelled batch size
 
@@ -430,6 +435,8 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError(
             f"semi.gmf_size_rule: {config.semi.gmf_size_rule!r} is not 'quantile' or 'extent'"
         )
+    if config.semi.gmf_refit_steps < 1 or config.semi.gmf_reach < 0:
+        raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")
     if config.semi.gmf_filter not in ("mixture", "fixed"):
         raise ConfigError(
             f"semi.gmf_filter: {config.semi.gmf_filter!r} is not 'mixture' or 'fixed'"

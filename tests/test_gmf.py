@@ -363,6 +363,26 @@ def test_candidate_cap_and_fixed_mask():
     assert fixed_epsilon_keep_mask(perpendicular, 0.2).tolist() == [[True, True, False]]
 
 
+def test_pseudo_label_refit_steps_with_reach_grow_a_short_teacher_quad():
+    # A teacher quad on TRUE_WALL covering 2 of its 4 m: the single refit (the paper's) can
+    # only keep points inside it; three steps with a 0.5 m reach find the wall's far end.
+    rng = np.random.default_rng(5)
+    points, normals = _room_points(rng)
+    short = TRUE_WALL.copy()
+    short[1], short[6] = 0.6, 2.0
+    request = RefineRequest(
+        "scan", 0, short.astype(np.float32), points.astype(np.float32), normals.astype(np.float32)
+    )
+    single = refine_request(request, SemiConfig(gmf_size_rule="extent"))
+    grown = refine_request(
+        request, SemiConfig(gmf_size_rule="extent", gmf_refit_steps=3, gmf_reach=0.5)
+    )
+    assert single.quad is not None and grown.quad is not None
+    assert _worst_corner(single.quad) > 0.8  # still ~1 m short
+    assert _worst_corner(grown.quad) < 0.5 * _worst_corner(single.quad)
+    assert grown.num_kept > single.num_kept  # the wall points past the short quad's end
+
+
 def test_select_quad_to_refine():
     scores = torch.tensor([0.05, 0.5, 0.02, 0.9, 0.1])
     g = torch.Generator().manual_seed(0)
@@ -535,13 +555,20 @@ def test_iterative_refit_grows_a_short_quad_to_its_wall():
     short = TRUE_WALL.copy()
     short[1], short[6] = 0.6, 2.0
     config = SemiConfig(gmf_size_rule="extent")
-    refit = lambda steps: refine_walls_iteratively(  # noqa: E731
-        torch.tensor(points, dtype=torch.float32),
-        torch.tensor(normals, dtype=torch.float32),
-        torch.tensor(short[None], dtype=torch.float32),
-        config,
-        steps,
-    )[0].numpy()
+
+    def refit(steps: int) -> np.ndarray:
+        return (
+            refine_walls_iteratively(
+                torch.tensor(points, dtype=torch.float32),
+                torch.tensor(normals, dtype=torch.float32),
+                torch.tensor(short[None], dtype=torch.float32),
+                config,
+                steps,
+            )
+            .quads[0]
+            .numpy()
+        )
+
     # The quad's far end is 1.6 m short of the wall's: it grows by the 0.5 m reach per step.
     errors = [_worst_corner(refit(steps)) for steps in (0, 1, 2, 5)]
     assert errors[0] > errors[1] > errors[2] > errors[3]
@@ -549,11 +576,38 @@ def test_iterative_refit_grows_a_short_quad_to_its_wall():
     # A quad overshooting the wall shrinks back to its points in one step.
     long = TRUE_WALL.copy()
     long[6] = 5.5
-    config_long = refine_walls_iteratively(
-        torch.tensor(points, dtype=torch.float32),
-        torch.tensor(normals, dtype=torch.float32),
-        torch.tensor(long[None], dtype=torch.float32),
-        config,
-        1,
-    )[0].numpy()
+    config_long = (
+        refine_walls_iteratively(
+            torch.tensor(points, dtype=torch.float32),
+            torch.tensor(normals, dtype=torch.float32),
+            torch.tensor(long[None], dtype=torch.float32),
+            config,
+            1,
+        )
+        .quads[0]
+        .numpy()
+    )
     assert _worst_corner(long) > 0.7 and _worst_corner(config_long) < 0.2
+
+
+def test_iterative_refit_of_one_step_without_reach_is_the_single_refit():
+    rng = np.random.default_rng(4)
+    points, normals = _room_points(rng)
+    quads = np.stack([TRUE_WALL, TRUE_WALL + np.array([0, 0.3, 0, 0, 0, 0, -1.0, 0])])
+    args = (
+        torch.tensor(points, dtype=torch.float32)[None].expand(2, -1, -1),
+        torch.tensor(normals, dtype=torch.float32)[None].expand(2, -1, -1),
+        None,
+        torch.tensor(quads, dtype=torch.float32),
+        SemiConfig(gmf_size_rule="extent"),
+    )
+    single = refine_quads(*args)
+    iterated = refine_walls_iteratively(
+        args[0][0], args[1][0], args[3], args[4], steps=1, reach=0.0
+    )
+    for a, b in zip(single, iterated, strict=True):
+        assert torch.equal(a, b)
+    assert iterated.valid.all()
+    # No step: nothing is a pseudo-label, the input comes back unchanged.
+    none = refine_walls_iteratively(args[0][0], args[1][0], args[3], args[4], steps=0)
+    assert not none.valid.any() and torch.equal(none.quads, args[3])

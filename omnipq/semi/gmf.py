@@ -678,8 +678,9 @@ def refine_walls_iteratively(
     config: SemiConfig,
     steps: int,
     reach: float = 0.5,
-) -> torch.Tensor:
-    """Predicted walls of one scan refitted to its points ``steps`` times.  -> (P, 8).
+    generator: torch.Generator | None = None,
+) -> Refinement:
+    """Walls of one scan refitted to its points ``steps`` times.
 
     Each step filters the points of every quad grown by ``reach`` metres past each edge and
     replaces the quad by the refit (``config.gmf_size_rule``) where it is valid. Without the
@@ -687,21 +688,34 @@ def refine_walls_iteratively(
     tight "belongs" component of a clean wall (~0.05 m) rejects: a short quad would grow by
     centimetres per step. With it, a quad whose end is within ``reach`` of the wall's end
     finds that end in one step, and one that overshoots shrinks back to the points.
+    ``steps=1, reach=0`` is :func:`refine_quads`, the paper's single refit.
 
     Args:
         points: (N, 3); normals: (N, 3) unit (any sign); quads: (P, 8); config: as
-            :func:`refine_quads`.
+            :func:`refine_quads`; generator: as :func:`refine_quads`.
+    Returns:
+        :class:`Refinement` of (P, ...): the last valid refit of each quad (the input where
+        none was valid), ``valid`` where at least one step was, ``num_kept`` and
+        ``threshold`` of its last valid step.
     """
-    if quads.shape[0] == 0:
-        return quads
-    points = points.expand(quads.shape[0], -1, -1)
-    normals = normals.expand(quads.shape[0], -1, -1)
+    count = quads.shape[0]
+    valid = torch.zeros(count, dtype=torch.bool, device=quads.device)
+    num_kept = torch.zeros(count, dtype=torch.long, device=quads.device)
+    # The fit's dtype (float64), as refine_quads gives it.
+    threshold = torch.full((count,), float("inf"), dtype=torch.float64, device=quads.device)
+    if count == 0:
+        return Refinement(quads, valid, num_kept, threshold)
+    points = points.expand(count, -1, -1)
+    normals = normals.expand(count, -1, -1)
     for _ in range(steps):
         grown = quads.clone()
         grown[:, 6:8] += 2.0 * reach
-        refinement = refine_quads(points, normals, None, grown, config)
-        quads = torch.where(refinement.valid[:, None], refinement.quads, quads)
-    return quads
+        step = refine_quads(points, normals, None, grown, config, generator)
+        quads = torch.where(step.valid[:, None], step.quads, quads)
+        num_kept = torch.where(step.valid, step.num_kept, num_kept)
+        threshold = torch.where(step.valid, step.threshold, threshold)
+        valid |= step.valid
+    return Refinement(quads, valid, num_kept, threshold)
 
 
 def select_quad_to_refine(

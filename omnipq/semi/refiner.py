@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from omnipq.config import SemiConfig
-from omnipq.semi.gmf import refine_quads
+from omnipq.semi.gmf import refine_walls_iteratively
 
 
 @dataclass(frozen=True)
@@ -63,12 +63,16 @@ class RefinedQuad:
 def refine_request(
     request: RefineRequest, config: SemiConfig, generator: torch.Generator | None = None
 ) -> RefinedQuad:
-    """Run :func:`omnipq.semi.gmf.refine_quads` on one request (CPU, float64 fit)."""
+    """Refit one request's teacher quad (CPU, float64 fit): ``config.gmf_refit_steps`` GMF
+    steps on the quad grown by ``config.gmf_reach`` (1 and 0: the paper's single refit,
+    :func:`omnipq.semi.gmf.refine_quads`)."""
     start = time.perf_counter()
-    points = torch.from_numpy(np.asarray(request.points, dtype=np.float32))[None]  # (1, N, 3)
-    normals = torch.from_numpy(np.asarray(request.normals, dtype=np.float32))[None]
+    points = torch.from_numpy(np.asarray(request.points, dtype=np.float32))  # (N, 3)
+    normals = torch.from_numpy(np.asarray(request.normals, dtype=np.float32))
     quad = torch.from_numpy(np.asarray(request.quad, dtype=np.float32))[None]  # (1, 8)
-    refinement = refine_quads(points, normals, None, quad, config, generator)
+    refinement = refine_walls_iteratively(
+        points, normals, quad, config, config.gmf_refit_steps, config.gmf_reach, generator
+    )
     valid = bool(refinement.valid[0])
     return RefinedQuad(
         scan_id=request.scan_id,

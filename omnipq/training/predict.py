@@ -89,7 +89,7 @@ def refine_predictions(
         torch.from_numpy(np.ascontiguousarray(kept[:, :8])).float(),
         refit,
         eval_config.refine_steps,
-    )
+    ).quads
     refined = np.concatenate([quads.numpy(), kept[:, 8:9]], axis=1).astype(kept.dtype)
     return postprocess_quads(refined, eval_config)
 
