@@ -43,6 +43,12 @@ ABLATIONS = {
     "gmf_fixed_epsilon": ("gmf", {"semi": {"gmf_filter": "fixed"}}),
     # Not in the paper: GMF with the extent re-estimation (semi.gmf.extent_quads_from_points).
     "gmf_extent": ("gmf", {"semi": {"gmf_size_rule": "extent"}}),
+    # Not in the paper: QMT + GMF with the test-time refit as the pseudo-label (extent rule,
+    # three steps on the quad grown by 0.5 m), which can grow a teacher quad to its wall.
+    "qmt_gmf_grow": (
+        "qmt_gmf",
+        {"semi": {"gmf_size_rule": "extent", "gmf_refit_steps": 3, "gmf_reach": 0.5}},
+    ),
     "qmt_gmf_no_transforms": (
         "qmt_gmf",
         {"data": {"augment": {"flip": False, "rotate": False, "scale": False}}},
