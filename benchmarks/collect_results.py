@@ -14,6 +14,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SECTIONS = [
+    ("long10/semi", "Semi-supervised at 10 % labels from a trained baseline (grid long10)"),
+    ("long10_analysis", "What the long10 grid shows"),
     ("semi", "Semi- and omni-supervised experiments (Tables 1-5 in shape)"),
     ("semi_analysis", "What the semi- and omni-supervised grid shows so far"),
     ("semi_followups", "Semi/omni follow-ups: omni continuation at a small LR, GMF extent rule"),
@@ -26,6 +28,7 @@ SECTIONS = [
     ("train_step", "Train step by method (local mode)"),
     ("gmf", "Gamma Mixture Filtering: batched fit vs per-quad scipy"),
     ("ray", "Ray service: Data streaming, DDP scaling, GMF pool"),
+    ("ray_split", "Ray Data: direct read vs streaming_split (diagnostic)"),
     ("ray_notes", "Ray service: what changed"),
     ("synth", "Synthetic generator speed and statistics"),
     ("fps", "Farthest point sampling (preprocessing)"),
