@@ -49,6 +49,10 @@ ABLATIONS = {
         "qmt_gmf",
         {"semi": {"gmf_size_rule": "extent", "gmf_refit_steps": 3, "gmf_reach": 0.5}},
     ),
+    # Not in the paper: QMT + GMF with 10x the paper's weights (0.5 and 5e-3); at the paper's
+    # weights the two terms carry ~1.2 % and ~0.13 % of the loss here
+    # (benchmarks/loss_shares.py on the long10 cells).
+    "qmt_gmf_strong": ("qmt_gmf", {"semi": {"qmt_weight": 0.5, "gmf_weight": 5e-3}}),
     "qmt_gmf_no_transforms": (
         "qmt_gmf",
         {"data": {"augment": {"flip": False, "rotate": False, "scale": False}}},
