@@ -241,8 +241,10 @@ def bench_split(config, paths: list[str], repeats: int) -> list[tuple[str, float
 
 
 def _busy_student(model_config, batch_size: int) -> None:
-    """The compute of one Train worker without its communication: forward + backward +
-    AdamW of the same model on random views, until cancelled."""
+    """Most of one Train worker's compute, without its communication: the student's
+    forward + backward + AdamW of the same model on random views, until cancelled. No
+    teacher pass, so it loads the cores a little less than a second worker: the
+    comparison leans against the 2-worker run."""
     torch.set_num_threads(1)
     from omnipq.model.pq_transformer import build_model
 
