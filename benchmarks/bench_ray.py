@@ -131,6 +131,28 @@ def _count_worker(loop_config: dict) -> None:
         )
 
 
+def paired_median_rows(
+    reference: tuple[str, list[float]], others: list[tuple[str, list[float]]]
+) -> list[tuple[str, float, float]]:
+    """Table rows of rates measured in alternation: the median rate of each, and for the
+    others the median of their per-repeat ratios to the reference (each ratio pairs runs
+    made minutes apart, which this drifting machine needs)."""
+    label, base = reference
+    base_a = np.array(base)
+    n = f"median of {len(base)}"
+    rows = [(f"{label}, {n}", float(np.median(base_a)), 1.0)]
+    for name, rates in others:
+        rates_a = np.array(rates)
+        rows.append(
+            (
+                f"{name}, {n} (ratio: median of pairs)",
+                float(np.median(rates_a)),
+                float(np.median(rates_a / base_a)),
+            )
+        )
+    return rows
+
+
 def _stream_into_worker(config, paths: list[str]) -> tuple[float, float]:
     """(scans/s over 4 streamed epochs incl. start-up, steady-state scans/s of epochs 2-4)."""
     import ray.train
@@ -164,8 +186,8 @@ def _stream_into_worker(config, paths: list[str]) -> tuple[float, float]:
 
 def bench_data(config, paths: list[str], repeats: int) -> list[tuple[str, float, float]]:
     """Local loop and Ray Data, alternated ``repeats`` times: this shared machine's speed
-    drifts by 1.5x within minutes, so each ratio pairs a local pass with the Ray run right
-    after it, and the rows give medians."""
+    drifts by several times within minutes, so each ratio pairs a local pass with the Ray
+    run right after it, and the rows give medians."""
     from omnipq.distributed.data import prepare_row
 
     k = config.model.num_points
@@ -178,22 +200,13 @@ def bench_data(config, paths: list[str], repeats: int) -> list[tuple[str, float,
         rate_total, rate_steady = _stream_into_worker(config, paths)
         total.append(rate_total)
         steady.append(rate_steady)
-    local_a, total_a, steady_a = np.array(local), np.array(total), np.array(steady)
-    n = f"median of {repeats}"
-    return [
-        (f"local loop (read+decode+2 FPS views), {n}", float(np.median(local_a)), 1.0),
-        (
-            f"Ray Data into 1 Train worker, 4 epochs incl. start-up, {n} (ratio: median of pairs)",
-            float(np.median(total_a)),
-            float(np.median(total_a / local_a)),
-        ),
-        (
-            f"Ray Data into 1 Train worker, steady state (epochs 2-4), {n} "
-            "(ratio: median of pairs)",
-            float(np.median(steady_a)),
-            float(np.median(steady_a / local_a)),
-        ),
-    ]
+    return paired_median_rows(
+        ("local loop (read+decode+2 FPS views)", local),
+        [
+            ("Ray Data into 1 Train worker, 4 epochs incl. start-up", total),
+            ("Ray Data into 1 Train worker, steady state (epochs 2-4)", steady),
+        ],
+    )
 
 
 def bench_split(config, paths: list[str], repeats: int) -> list[tuple[str, float, float]]:
@@ -224,20 +237,10 @@ def bench_split(config, paths: list[str], repeats: int) -> list[tuple[str, float
                 )
             )
         )
-    direct_a, through_a = np.array(direct), np.array(through)
-    n = f"median of {repeats}"
-    return [
-        (
-            f"Ray Data into the driver, iter_batches, steady state, {n}",
-            float(np.median(direct_a)),
-            1.0,
-        ),
-        (
-            f"Ray Data through streaming_split(1) into the driver, steady state, {n}",
-            float(np.median(through_a)),
-            float(np.median(through_a / direct_a)),
-        ),
-    ]
+    return paired_median_rows(
+        ("Ray Data into the driver, iter_batches, steady state", direct),
+        [("Ray Data through streaming_split(1) into the driver, steady state", through)],
+    )
 
 
 def _busy_student(model_config, batch_size: int) -> None:
@@ -349,14 +352,13 @@ def main() -> int:
     ensure_synthetic_data(config, specs)
     ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
     rows = []
+    from omnipq.data.store import list_scan_paths
+
+    paths, repeats = list_scan_paths(config.data.train), 3 if args.quick else 5
     if "data" in parts:
-        from omnipq.data.store import list_scan_paths
-
-        rows += bench_data(config, list_scan_paths(config.data.train), 3 if args.quick else 5)
+        rows += bench_data(config, paths, repeats)
     if "split" in parts:
-        from omnipq.data.store import list_scan_paths
-
-        rows += bench_split(config, list_scan_paths(config.data.train), 3 if args.quick else 5)
+        rows += bench_split(config, paths, repeats)
     if "train" in parts:
         rows += bench_train(config)
     if "gmf" in parts:

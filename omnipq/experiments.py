@@ -516,7 +516,7 @@ def _lock_is_stale(path: Path) -> bool:
     except ProcessLookupError:
         return True
     except PermissionError:  # alive, another user's
-        return False
+        pass
     return False
 
 
