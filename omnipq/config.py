@@ -179,11 +179,36 @@ class LossConfig:
     corner_weight: float = 0.0
 
 
+SEMI_METHODS = ("supervised", "supervised_ema", "qmt", "gmf", "qmt_gmf")
+
+
+def has_teacher(method: str) -> bool:
+    """Whether the run keeps an EMA teacher (and is scored with it)."""
+    return method != "supervised"
+
+
+def uses_unlabelled(method: str) -> bool:
+    """Whether the run reads unlabelled scans and feeds the teacher its own view of them.
+    ``supervised_ema`` keeps a teacher but never shows it (or the student) an unlabelled scan:
+    the control that separates the EMA averaging from what the unlabelled scans teach."""
+    return method in ("qmt", "gmf", "qmt_gmf")
+
+
+def uses_qmt(method: str) -> bool:
+    return method in ("qmt", "qmt_gmf")
+
+
+def uses_gmf(method: str) -> bool:
+    return method in ("gmf", "qmt_gmf")
+
+
 @dataclass(frozen=True)
 class SemiConfig:
     """Quad Mean Teacher (Sec. III-A) and Gamma Mixture Filtering (Sec. III-B)."""
 
-    method: str = "supervised"  # supervised | qmt | gmf | qmt_gmf
+    # supervised | qmt | gmf | qmt_gmf, or supervised_ema: the supervised loss alone with an
+    # EMA teacher that is scored (the control for what the teacher's averaging alone gives).
+    method: str = "supervised"
     ema_max_momentum: float = 0.999  # momentum = min(1 - 1/(step+1), this)
     qmt_weight: float = 0.05
     qmt_rampup_steps: int = 1000  # SESS sigmoid ramp-up exp(-5 (1 - t)^2)
@@ -416,9 +441,8 @@ def _plain(value):
 
 def validate_config(config: JobConfig) -> None:
     """Cross-field checks that a type alone cannot express."""
-    methods = ("supervised", "qmt", "gmf", "qmt_gmf")
-    if config.semi.method not in methods:
-        raise ConfigError(f"semi.method: {config.semi.method!r} is not one of {methods}")
+    if config.semi.method not in SEMI_METHODS:
+        raise ConfigError(f"semi.method: {config.semi.method!r} is not one of {SEMI_METHODS}")
     if config.loss.assignment not in ("center", "center_xy", "surface"):
         raise ConfigError(
             f"loss.assignment: {config.loss.assignment!r} is not center, center_xy or surface"

@@ -53,6 +53,9 @@ ABLATIONS = {
     # weights the two terms carry ~1.2 % and ~0.13 % of the loss here
     # (benchmarks/loss_shares.py on the long10 cells).
     "qmt_gmf_strong": ("qmt_gmf", {"semi": {"qmt_weight": 0.5, "gmf_weight": 5e-3}}),
+    # Not in the paper: the supervised continuation with an EMA teacher that is scored, no
+    # unlabelled scan anywhere; what the teachers' averaging alone gives (long10_analysis.md).
+    "ema_control": ("supervised_ema", {}),
     "qmt_gmf_no_transforms": (
         "qmt_gmf",
         {"data": {"augment": {"flip": False, "rotate": False, "scale": False}}},
@@ -333,7 +336,7 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
         "by_seed": {},  # fraction -> method -> seed -> F1, for differences paired by seed
         # The same cells scored with the student weights (the baseline has no teacher: its
         # own F1); only cells whose student was scored (``evaluate_student``).
-        "student": {"fractions": {}, "omni": {}},
+        "student": {"fractions": {}, "omni": {}, "ablations": {}},
     }
     for r in results:
         if r["setting"] == "semi":
@@ -356,7 +359,14 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
             if student is not None:
                 table["student"]["omni"].setdefault(name, []).append(student)
         else:
+            # Also paired by seed with the baseline of the ablation's fraction: every variant
+            # continues the same pretrained checkpoint of its seed.
             table["ablations"].setdefault(r["variant"], []).append(final_f1(r))
+            by_seed = table["by_seed"].setdefault(f"{r['fraction']:g}", {})
+            by_seed.setdefault(r["variant"], {})[str(r["seed"])] = final_f1(r)
+            student = _student_f1(r)
+            if student is not None:
+                table["student"]["ablations"].setdefault(r["variant"], []).append(student)
     table["num_steps"] = spec.num_steps
     table["pretrain_steps"] = spec.pretrain_steps
     return table
@@ -447,8 +457,12 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
         ]
     if table["ablations"]:
         lines += ["", f"Ablations at {spec.ablation_fraction * 100:g} % labels:", ""]
-        lines += ["| variant | F1 |", "|---|---|"]
-        lines += [f"| {k} | {_cell_text(v)} |" for k, v in table["ablations"].items()]
+        lines += ["| variant | F1 | student F1 |", "|---|---|---|"]
+        ablation_student = table.get("student", {}).get("ablations", {})
+        lines += [
+            f"| {k} | {_cell_text(v)} | {_cell_text(ablation_student.get(k, []))} |"
+            for k, v in table["ablations"].items()
+        ]
     return "\n".join(lines) + "\n"
 
 

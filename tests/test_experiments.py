@@ -136,6 +136,10 @@ def test_summary_groups_f1_by_row_and_method():
             result("pretrain", "supervised", 0.1, 0, 0.1),
             result("omni", "supervised", 1.0, 0, 0.1),
             result("omni", "qmt_gmf", 1.0, 0, 0.2),
+            {
+                **result("ablation", "supervised_ema", 0.1, 1, 0.35, "ema_control"),
+                "student_eval": {"f1": 0.25},
+            },
         ],
         spec,
     )
@@ -143,9 +147,13 @@ def test_summary_groups_f1_by_row_and_method():
     assert table["omni"] == {"labelled_only": [0.1], "qmt_gmf": [0.2]}
     # Student weights: the baseline's own F1 (no teacher), the stored student score otherwise.
     assert table["student"]["fractions"]["0.1"] == {"baseline": [0.2, 0.3], "qmt_gmf": [0.5]}
-    # qmt_gmf ran only with seed 0: paired with seed 0's baseline (0.4 - 0.2).
-    [(fraction, method, diffs)] = paired_differences(table)
-    assert (fraction, method) == ("0.1", "qmt_gmf") and diffs == [("0", pytest.approx(0.2))]
+    assert table["ablations"] == {"ema_control": [0.35]}
+    assert table["student"]["ablations"] == {"ema_control": [0.25]}
+    # qmt_gmf ran only with seed 0: paired with seed 0's baseline (0.4 - 0.2); the ablation
+    # only with seed 1 (0.35 - 0.3).
+    [ablation, semi] = paired_differences(table)
+    assert semi[:2] == ("0.1", "qmt_gmf") and semi[2] == [("0", pytest.approx(0.2))]
+    assert ablation[:2] == ("0.1", "ema_control") and ablation[2] == [("1", pytest.approx(0.05))]
     json.dumps(table)
 
 

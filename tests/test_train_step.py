@@ -18,6 +18,7 @@ from omnipq.config import (
     SemiConfig,
     TrainConfig,
     model_preset,
+    uses_unlabelled,
 )
 from omnipq.data.batch import collate_scans
 from omnipq.data.scan import Scan, validate_scan
@@ -97,7 +98,7 @@ def rooms(
 
 
 def stream_for(config: JobConfig, labelled, unlabelled) -> StepInputStream:
-    teacher = config.semi.method != "supervised"
+    teacher = uses_unlabelled(config.semi.method)
     return StepInputStream(
         labelled,
         unlabelled,
@@ -165,6 +166,37 @@ def test_teacher_follows_the_ema_of_the_student():
     ):
         expected = momentum * before + (1 - momentum) * s.detach().double()
         torch.testing.assert_close(t.double(), expected, rtol=0, atol=1e-6)
+
+
+def test_supervised_ema_is_the_supervised_student_with_an_ema_teacher():
+    """The control method: the student takes exactly the supervised steps (same inputs, same
+    updates, no unlabelled scan), and its teacher is their EMA (float64 recursion)."""
+    configs = [tiny_config(m, dropout=0.0) for m in ("supervised", "supervised_ema")]
+    states = []
+    for config in configs:
+        torch.manual_seed(3)
+        states.append(build_train_state(config, "cpu"))
+    plain, ema = states
+    assert plain.teacher is None and ema.teacher is not None
+    streams = [stream_for(c, *rooms(num_unlabelled=0)) for c in configs]
+    reference = None
+    for step in range(3):
+        for state, config, stream in zip(states, configs, streams, strict=True):
+            metrics = train_step(state, next(stream), config, None, None, step_generator(0, step))
+            assert metrics.num_unlabelled == 0 and metrics.qmt == 0 and metrics.gmf == 0
+        for a, b in zip(plain.student.parameters(), ema.student.parameters(), strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        student = [p.detach().double() for p in ema.student.parameters()]
+        momentum = ema_momentum(step, configs[1].semi.ema_max_momentum)
+        reference = (
+            student
+            if reference is None
+            else [
+                momentum * r + (1 - momentum) * s for r, s in zip(reference, student, strict=True)
+            ]
+        )
+        for t, r in zip(ema.teacher.parameters(), reference, strict=True):
+            torch.testing.assert_close(t.double(), r, rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("plain", [False, True])

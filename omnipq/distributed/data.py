@@ -29,10 +29,10 @@ import ray.data
 import torch
 from ray.data.collate_fn import NumpyBatchCollateFn
 
-from omnipq.config import DataConfig, JobConfig, RayConfig
+from omnipq.config import DataConfig, JobConfig, RayConfig, uses_gmf, uses_unlabelled
 from omnipq.data.batch import Batch
 from omnipq.data.scan import MAX_WALLS, WALL_DIM, ScanError
-from omnipq.training.data import split_labelled, uses_gmf, uses_teacher
+from omnipq.training.data import split_labelled
 from omnipq.training.records import StepInputs
 
 log = logging.getLogger(__name__)
@@ -97,7 +97,7 @@ def resolve_pools(config: DataConfig, semi_method: str) -> ScanPools:
         raise ValueError(
             f"{config.train}: no labelled scans (labelled_fraction {config.labelled_fraction})"
         )
-    if not uses_teacher(semi_method):
+    if not uses_unlabelled(semi_method):
         return ScanPools(labelled, [], fs)
     if config.unlabelled:
         unlabelled, fs_u = _inner_paths(config.unlabelled)

@@ -25,7 +25,7 @@ import ray
 import ray.train
 import ray.train.torch
 
-from omnipq.config import JobConfig, config_to_dict
+from omnipq.config import JobConfig, config_to_dict, has_teacher, uses_gmf, uses_unlabelled
 from omnipq.distributed.data import (
     LABELLED,
     UNLABELLED,
@@ -35,7 +35,6 @@ from omnipq.distributed.data import (
 )
 from omnipq.distributed.ledger import LedgerSummary, RunLedger
 from omnipq.distributed.sync import gather_strings, module_digest, synchronize_teacher_buffers
-from omnipq.training.data import uses_gmf, uses_teacher
 
 log = logging.getLogger(__name__)
 
@@ -156,11 +155,11 @@ def train_worker(loop_config: dict) -> None:
     node_id = ray.get_runtime_context().get_node_id()
     ledger.register_worker.remote(attempt, rank, os.getpid(), node_id)
 
-    teacher = uses_teacher(config.semi.method)
+    with_unlabelled = uses_unlabelled(config.semi.method)
     labelled = CyclingShard(ray.train.get_dataset_shard(LABELLED), config.train.batch_size, True)
     labelled.epoch = int(extra.get("labelled_epoch", 0))
     unlabelled = None
-    if teacher:
+    if with_unlabelled:
         per_step = config.semi.unlabelled_per_batch or config.train.batch_size
         unlabelled = CyclingShard(ray.train.get_dataset_shard(UNLABELLED), per_step, False)
         unlabelled.epoch = int(extra.get("unlabelled_epoch", 0))
@@ -221,7 +220,7 @@ def train_worker(loop_config: dict) -> None:
             waited = time.perf_counter()
             views_l = labelled.next()
             views_u = unlabelled.next() if unlabelled is not None else None
-            inputs = step_inputs_from_views(views_l, views_u, with_teacher=teacher)
+            inputs = step_inputs_from_views(views_l, views_u, with_teacher=with_unlabelled)
             started = time.perf_counter()
             rng = step_generator(config.train.seed + RANK_SEED_STRIDE * rank, state.step)
             last_metrics = train_step(state, inputs, config, refiner, bank, rng)
@@ -345,7 +344,7 @@ def evaluate_checkpoint(config: JobConfig, checkpoint) -> dict:
     scans = validation_scans(read_folder(config.data.val).scans, config.data)
     if not scans:
         return {}
-    weights = "teacher" if uses_teacher(config.semi.method) else "student"
+    weights = "teacher" if has_teacher(config.semi.method) else "student"
     with checkpoint.as_directory() as folder:
         model, _ = load_model_for_inference(Path(folder) / CHECKPOINT_FILE, "cpu", weights)
     result = evaluate_model(model, scans, config.model, config.eval)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from omnipq.config import DataConfig, JobConfig
+from omnipq.config import DataConfig, JobConfig, uses_gmf, uses_unlabelled
 from omnipq.data.batch import collate_scans
 from omnipq.data.preprocess import (
     ensure_normals,
@@ -131,14 +131,6 @@ class ViewCache:
         return select_points(scan, self.indices(scan, variant % self.num_variants))
 
 
-def uses_teacher(method: str) -> bool:
-    return method in ("qmt", "gmf", "qmt_gmf")
-
-
-def uses_gmf(method: str) -> bool:
-    return method in ("gmf", "qmt_gmf")
-
-
 def validation_scans(scans: Sequence[Scan], data: DataConfig) -> list[Scan]:
     """The scans a run is validated on: the labelled ones, presampled as in training, by id,
     the first ``data.max_val_scans`` of them (0: all). Every evaluation of a run's
@@ -175,7 +167,7 @@ def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
             f"labelled_fraction {data.labelled_fraction})"
         )
     unlabelled: list[Scan] = []
-    if uses_teacher(method):
+    if uses_unlabelled(method):
         if data.unlabelled:
             report = read_folder(data.unlabelled, progress=progress)
             bad += report.errors
@@ -250,7 +242,7 @@ class StepInputStream:
     def from_config(
         cls, data: LocalData, config: JobConfig, start_step: int = 0, prefetch: bool = True
     ) -> StepInputStream:
-        teacher = uses_teacher(config.semi.method)
+        teacher = uses_unlabelled(config.semi.method)
         return cls(
             data.labelled,
             data.unlabelled,

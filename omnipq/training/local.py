@@ -14,14 +14,14 @@ from pathlib import Path
 
 import torch
 
-from omnipq.config import JobConfig, load_config, parse_overrides
+from omnipq.config import JobConfig, load_config, parse_overrides, uses_gmf
 from omnipq.monitoring.sink import MetricsSink, NullSink
 from omnipq.training.checkpoint import (
     initialize_from_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
-from omnipq.training.data import LocalData, StepInputStream, load_local_data, uses_gmf
+from omnipq.training.data import LocalData, StepInputStream, load_local_data
 from omnipq.training.predict import evaluate_model
 from omnipq.training.records import EvalResult
 from omnipq.training.state import (

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from omnipq.config import JobConfig, OptimConfig
+from omnipq.config import JobConfig, OptimConfig, has_teacher
 from omnipq.model.pq_transformer import build_model
 from omnipq.semi.ema import create_teacher
 
@@ -105,7 +105,7 @@ def build_optimizer(
 def build_train_state(config: JobConfig, device: torch.device | str) -> TrainState:
     """A fresh student (and EMA teacher unless ``semi.method == 'supervised'``) on ``device``."""
     student = build_model(config.model).to(device)
-    teacher = create_teacher(student) if config.semi.method != "supervised" else None
+    teacher = create_teacher(student) if has_teacher(config.semi.method) else None
     optimizer, scheduler = build_optimizer(student, config.optim, config.train.num_steps)
     return TrainState(student, teacher, optimizer, scheduler, step=0, config=config)
 

@@ -20,7 +20,7 @@ import time
 import numpy as np
 import torch
 
-from omnipq.config import JobConfig
+from omnipq.config import JobConfig, uses_gmf, uses_qmt, uses_unlabelled
 from omnipq.data.batch import Batch
 from omnipq.geometry.transforms import (
     SceneTransform,
@@ -45,14 +45,6 @@ from omnipq.training.state import TrainState
 # How long a synchronous step waits for its own refits before counting them as missed.
 SYNC_REFIT_TIMEOUT_S = 300.0
 SYNC_POLL_S = 0.5
-
-
-def uses_qmt(method: str) -> bool:
-    return method in ("qmt", "qmt_gmf")
-
-
-def uses_gmf(method: str) -> bool:
-    return method in ("gmf", "qmt_gmf")
 
 
 def _quad_of(prediction: QuadPrediction, b: int, q: int) -> np.ndarray:
@@ -211,7 +203,7 @@ def train_step(
 
     qmt_value = qmt_weight = distance = gmf_value = 0.0
     requested = accepted = missed = 0
-    if method != "supervised":
+    if uses_unlabelled(method):
         if state.teacher is None:
             raise ValueError(f"semi.method = {method!r} needs a teacher, the train state has none")
         if inputs.teacher_view is None:
