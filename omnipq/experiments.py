@@ -168,8 +168,9 @@ def dataset_folders(spec: GridSpec) -> dict[str, str]:
 
 
 def ensure_datasets(spec: GridSpec) -> dict[str, str]:
-    """Generate the benchmark splits if missing (deterministic per ``data.seed``)."""
-    from omnipq.data.synth import synthesize_dataset
+    """Generate the benchmark splits if missing or made from other domain statistics than
+    today's (deterministic per ``data.seed``; the folder's ``synth.json`` says what made it)."""
+    from omnipq.data.synth import SYNTH_MANIFEST, synth_manifest, synthesize_dataset
 
     folders = dataset_folders(spec)
     plan = {
@@ -180,8 +181,18 @@ def ensure_datasets(spec: GridSpec) -> dict[str, str]:
     }
     for key, (domain, count, seed) in plan.items():
         folder = Path(folders[key])
+        manifest = folder / SYNTH_MANIFEST
         if folder.is_dir() and len(list(folder.glob("*.npz"))) >= count:
-            continue
+            if not manifest.exists():
+                log.warning(
+                    "%s: no %s (an older omnipq made it); regenerating", folder, manifest.name
+                )
+            else:
+                stored = json.loads(manifest.read_text())
+                stored.pop("num_scans", None)
+                if stored == synth_manifest(domain, seed):
+                    continue
+                log.warning("%s: made from other %s statistics; regenerating", folder, domain)
         log.info("generating %d %s scans into %s", count, domain, folder)
         synthesize_dataset(domain, count, seed, str(folder), progress=False)
     return folders

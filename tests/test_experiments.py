@@ -11,6 +11,7 @@ from omnipq.experiments import (
     cell_lock,
     cell_overrides,
     dataset_folders,
+    ensure_datasets,
     grid_cells,
     load_grid,
     paired_differences,
@@ -185,3 +186,37 @@ def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch, caplog):
     assert "optim.lr" in caplog.text and "use another --out" in caplog.text
     table = json.loads((tmp_path / "semi.json").read_text())
     assert set(table["fractions"]["0.5"]) == {"baseline", "qmt_gmf"}
+
+
+def test_datasets_are_regenerated_when_their_domain_statistics_change(
+    tmp_path, monkeypatch, caplog
+):
+    from dataclasses import replace
+
+    import numpy as np
+
+    from omnipq.data import synth
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        '[grid]\nbase_job = "jobs/experiment.toml"\nnum_steps = 1\n'
+        f'[data]\nroot = "{tmp_path / "data"}"\nnum_scannet_train = 1\nnum_scannet_val = 1\n'
+        "num_arkit_train = 1\nnum_arkit_val = 1\n"
+    )
+    spec = load_grid(grid)
+    folders = ensure_datasets(spec)
+    files = {k: next(Path(v).glob("*.npz")) for k, v in folders.items()}
+    stamps = {k: f.stat().st_mtime_ns for k, f in files.items()}
+    walls = np.load(files["arkit_val"])["walls"]
+    ensure_datasets(spec)  # up to date: nothing rewritten
+    assert {k: f.stat().st_mtime_ns for k, f in files.items()} == stamps
+    rotated = replace(synth.DOMAINS["arkit"], random_yaw=True)
+    monkeypatch.setitem(synth.DOMAINS, "arkit", rotated)
+    with caplog.at_level("WARNING", logger="omnipq.experiments"):
+        ensure_datasets(spec)
+    assert folders["arkit_val"] in caplog.text and folders["scannet_val"] not in caplog.text
+    assert files["scannet_val"].stat().st_mtime_ns == stamps["scannet_val"]
+    regenerated = np.load(files["arkit_val"])["walls"]
+    assert regenerated.shape == walls.shape and not np.allclose(regenerated, walls)
+    manifest = json.loads((Path(folders["arkit_val"]) / "synth.json").read_text())
+    assert manifest["params"]["random_yaw"] is True and manifest["num_scans"] == 1

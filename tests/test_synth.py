@@ -182,9 +182,10 @@ def test_domains_differ_in_documented_statistics():
     assert all(s.num_points == 50_000 for s in scannet)
     counts = np.array([s.num_points for s in arkit])
     assert counts.min() >= 30_000 and counts.max() <= 80_000 and counts.std() > 3_000
-    # Yaw: ScanNet rooms are axis-aligned, ARKit rooms are not.
-    assert min(_axis_aligned_length_share(s.walls) for s in scannet) >= 0.5
-    assert np.mean([_axis_aligned_length_share(s.walls) < 0.5 for s in arkit]) >= 0.8
+    # Yaw: neither is rotated (ARKitScenes' wall labels are axis-aligned boxes, so are the
+    # scans they label): most wall length of every room is axis-aligned in both domains.
+    for scans in (scannet, arkit):
+        assert min(_axis_aligned_length_share(s.walls) for s in scans) >= 0.5
 
     # Coverage: ARKit walls are less completely scanned.
     def mean_support(scans):

@@ -25,7 +25,7 @@ walls only, at most 32.
 Two domains differ in their statistics (:data:`DOMAINS`, :func:`describe_domains`):
 ``scannet`` (complete, axis-aligned reconstructions, 50k points, ceiling mostly
 missing) and ``arkit`` (30-80k points, heavier clutter and noise, partial
-coverage, random yaw, larger rooms, floor not at z = 0).
+coverage, larger rooms, floor not at z = 0; walls axis-aligned as in ARKitScenes' labels).
 
 Pure functions of a :class:`numpy.random.Generator`; the only I/O is in
 :func:`synthesize_dataset` / :func:`run_synth`.
@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -145,7 +145,11 @@ DOMAINS: dict[str, DomainParams] = {
         room_size=(3.0, 9.5),
         ceiling_height=(2.3, 3.5),
         floor_z=(-0.6, 0.4),  # gravity-aligned, floor anywhere
-        random_yaw=True,
+        # Not rotated: ARKitScenes' wall labels are axis-aligned boxes (rotationYaw 0 in all
+        # 3439 labels of the 536 files in shared/data/arkitscenes_layouts), so the scans they
+        # label are wall-aligned too. A random yaw made this domain's gap to the scannet-like
+        # one far wider than the paper's (1.3 % F1 transfer vs its 10.7 %).
+        random_yaw=False,
         noise_sigma=(0.012, 0.025),  # LiDAR depth is noisier than ScanNet's fused meshes
         normal_noise=0.12,
         outlier_fraction=(0.004, 0.012),
@@ -1478,11 +1482,26 @@ def scan_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, index]))
 
 
+SYNTH_MANIFEST = "synth.json"
+
+
+def synth_manifest(domain: str, seed: int) -> dict:
+    """What a generated folder was made from: domain, seed and the domain's statistics, so a
+    folder made by an older version of :data:`DOMAINS` is recognised (scans are a pure
+    function of these and the scan index)."""
+    params = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(DOMAINS[domain]).items()}
+    return {"domain": domain, "seed": seed, "params": params}
+
+
 def synthesize_dataset(
     domain: str, num_scans: int, seed: int, out: str, fs=None, progress: bool = True
 ) -> list[str]:
-    """Write ``<out>/<scan_id>.npz`` for scans 0..num_scans-1 and return their paths."""
-    from omnipq.data.store import write_scan
+    """Write ``<out>/<scan_id>.npz`` for scans 0..num_scans-1 and return their paths, and
+    ``<out>/synth.json`` (:func:`synth_manifest`) once all are written."""
+    import json
+    import posixpath
+
+    from omnipq.data.store import resolve_location, write_scan
 
     if domain not in DOMAINS:
         raise ValueError(f"unknown synthetic domain {domain!r}; expected one of {sorted(DOMAINS)}")
@@ -1495,6 +1514,10 @@ def synthesize_dataset(
     for i in indices:
         scan = generate_room(domain, scan_rng(seed, i), scan_id_for(domain, seed, i))
         paths.append(write_scan(scan, out, fs=fs))
+    store, folder = resolve_location(out, fs, None)
+    store.makedirs(folder, exist_ok=True)
+    manifest = {**synth_manifest(domain, seed), "num_scans": num_scans}
+    store.pipe_file(posixpath.join(folder, SYNTH_MANIFEST), json.dumps(manifest).encode())
     return paths
 
 
