@@ -51,6 +51,12 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--num-scans", type=int, required=True)
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--out", required=True, help="output folder or s3://bucket/prefix")
+    synth.add_argument(
+        "--random-yaw",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="rotate every room by a random yaw (or not), whatever the domain does (diagnostics)",
+    )
     synth.set_defaults(run=_handler("omnipq.data.synth:run_synth"))
 
     convert = data_commands.add_parser("convert", help="convert real scans into the npz dataset")

@@ -80,6 +80,22 @@ def test_same_seed_same_arrays():
     assert c.points.shape != a.points.shape or not np.array_equal(c.points, a.points)
 
 
+def test_random_yaw_rotates_the_same_room_about_z():
+    from omnipq.data.synth import domain_params
+
+    upright = generate_room("arkit", scan_rng(7, 3), "x", domain_params("arkit", False))
+    turned = generate_room("arkit", scan_rng(7, 3), "x", domain_params("arkit", True))
+    assert upright.points.shape == turned.points.shape
+    a, b = upright.points.astype(np.float64), turned.points.astype(np.float64)
+    np.testing.assert_allclose(b[:, 2], a[:, 2], atol=1e-5)
+    np.testing.assert_allclose(np.hypot(*b[:, :2].T), np.hypot(*a[:, :2].T), atol=1e-4)
+    # one rotation for all points: the angle between the two xy vectors is the same everywhere
+    angle = np.angle((b[:, 0] + 1j * b[:, 1]) / (a[:, 0] + 1j * a[:, 1]))
+    far = np.hypot(*a[:, :2].T) > 0.5
+    assert np.ptp(np.unwrap(angle[far])) < 1e-3 and abs(angle[far][0]) > 1e-3
+    assert _axis_aligned_length_share(upright.walls) >= 0.5
+
+
 def test_scan_independent_of_num_scans(tmp_path):
     from omnipq.data.store import read_scan
 

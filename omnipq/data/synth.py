@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -1383,20 +1383,21 @@ def _yaw_matrix(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def generate_room(domain: str, rng: np.random.Generator, scan_id: str) -> Scan:
-    """One synthetic scan of ``domain`` (``scannet`` or ``arkit``), fully determined by ``rng``."""
-    scan, _ = generate_room_with_plan(domain, rng, scan_id)
+def generate_room(
+    domain: str, rng: np.random.Generator, scan_id: str, params: DomainParams | None = None
+) -> Scan:
+    """One synthetic scan of ``domain`` (``scannet`` or ``arkit``), fully determined by ``rng``;
+    ``params`` replaces the domain's statistics (diagnostics: :func:`domain_params`)."""
+    scan, _ = generate_room_with_plan(domain, rng, scan_id, params)
     return scan
 
 
 def generate_room_with_plan(
-    domain: str, rng: np.random.Generator, scan_id: str
+    domain: str, rng: np.random.Generator, scan_id: str, params: DomainParams | None = None
 ) -> tuple[Scan, RoomPlan]:
     """:func:`generate_room` plus the plan it was drawn from, expressed in the scan's frame
     (rotated by the domain's yaw), for tests and figures."""
-    if domain not in DOMAINS:
-        raise ValueError(f"unknown synthetic domain {domain!r}; expected one of {sorted(DOMAINS)}")
-    params = DOMAINS[domain]
+    params = params or domain_params(domain)
     plan = generate_plan(params, rng)
     scene = build_scene(plan, params, rng)
     cov = _sample_coverage(scene, params, rng)
@@ -1485,26 +1486,45 @@ def scan_rng(seed: int, index: int) -> np.random.Generator:
 SYNTH_MANIFEST = "synth.json"
 
 
-def synth_manifest(domain: str, seed: int) -> dict:
-    """What a generated folder was made from: domain, seed and the domain's statistics, so a
-    folder made by an older version of :data:`DOMAINS` is recognised (scans are a pure
-    function of these and the scan index)."""
-    params = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(DOMAINS[domain]).items()}
-    return {"domain": domain, "seed": seed, "params": params}
+def domain_params(domain: str, random_yaw: bool | None = None) -> DomainParams:
+    """The statistics of ``domain``, optionally with the yaw rotation switched (the rooms are
+    the same either way: the yaw is drawn after everything else)."""
+    if domain not in DOMAINS:
+        raise ValueError(f"unknown synthetic domain {domain!r}; expected one of {sorted(DOMAINS)}")
+    params = DOMAINS[domain]
+    return params if random_yaw is None else replace(params, random_yaw=random_yaw)
+
+
+def synth_manifest(domain: str, seed: int, params: DomainParams | None = None) -> dict:
+    """What a generated folder was made from: domain, seed and the statistics, so a folder
+    made by an older version of :data:`DOMAINS` is recognised (scans are a pure function of
+    these and the scan index)."""
+    fields = asdict(params or domain_params(domain))
+    return {
+        "domain": domain,
+        "seed": seed,
+        "params": {k: list(v) if isinstance(v, tuple) else v for k, v in fields.items()},
+    }
 
 
 def synthesize_dataset(
-    domain: str, num_scans: int, seed: int, out: str, fs=None, progress: bool = True
+    domain: str,
+    num_scans: int,
+    seed: int,
+    out: str,
+    fs=None,
+    progress: bool = True,
+    random_yaw: bool | None = None,
 ) -> list[str]:
     """Write ``<out>/<scan_id>.npz`` for scans 0..num_scans-1 and return their paths, and
-    ``<out>/synth.json`` (:func:`synth_manifest`) once all are written."""
+    ``<out>/synth.json`` (:func:`synth_manifest`) once all are written. ``random_yaw``
+    overrides the domain's (None: keep it)."""
     import json
     import posixpath
 
     from omnipq.data.store import resolve_location, write_scan
 
-    if domain not in DOMAINS:
-        raise ValueError(f"unknown synthetic domain {domain!r}; expected one of {sorted(DOMAINS)}")
+    params = domain_params(domain, random_yaw)
     indices = range(num_scans)
     if progress:
         from tqdm import tqdm
@@ -1512,11 +1532,11 @@ def synthesize_dataset(
         indices = tqdm(indices, desc=f"synth {domain}", unit="scan")
     paths = []
     for i in indices:
-        scan = generate_room(domain, scan_rng(seed, i), scan_id_for(domain, seed, i))
+        scan = generate_room(domain, scan_rng(seed, i), scan_id_for(domain, seed, i), params)
         paths.append(write_scan(scan, out, fs=fs))
     store, folder = resolve_location(out, fs, None)
     store.makedirs(folder, exist_ok=True)
-    manifest = {**synth_manifest(domain, seed), "num_scans": num_scans}
+    manifest = {**synth_manifest(domain, seed, params), "num_scans": num_scans}
     store.pipe_file(posixpath.join(folder, SYNTH_MANIFEST), json.dumps(manifest).encode())
     return paths
 
@@ -1525,6 +1545,8 @@ def run_synth(args: argparse.Namespace) -> int:
     """``omnipq data synth --domain D --num-scans N --seed S --out DIR``."""
     if args.num_scans < 0:
         raise SystemExit("--num-scans must be >= 0")
-    paths = synthesize_dataset(args.domain, args.num_scans, args.seed, args.out)
+    paths = synthesize_dataset(
+        args.domain, args.num_scans, args.seed, args.out, random_yaw=args.random_yaw
+    )
     print(f"wrote {len(paths)} synthetic-{args.domain} scans to {args.out}")
     return 0
