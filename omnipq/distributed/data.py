@@ -5,10 +5,10 @@ decoded and preprocessed by Ray Data tasks with fractional CPUs, and handed to
 the Train workers through ``streaming_split(equal=True)`` (Train's ``DataConfig``).
 Nothing is materialised, so the pool may be larger than the object store.
 
-A bad file costs only itself: the decode task returns ``ok=False`` with the error,
-records the path in the run ledger, and the row is filtered out.
+A bad file costs only itself: its decode returns ``ok=False`` with the error, records the
+path in the run ledger, and the row is dropped from its block (:func:`prepare_block`).
 
-Row schema after :func:`prepare_row` (K = ``model.num_points``, G = ``MAX_WALLS``):
+Row schema after :func:`prepare_block` (K = ``model.num_points``, G = ``MAX_WALLS``):
     scan_id: str; path: str; ok: bool; error: str;
     student_points, teacher_points: (K, 3) float32;
     student_normals, teacher_normals: (K, 3) float32;
@@ -191,8 +191,22 @@ def _normals_or_zeros(normals: np.ndarray | None, num_points: int) -> np.ndarray
     return np.zeros((num_points, 3), np.float32) if normals is None else normals
 
 
-def _is_ok(row: dict) -> bool:
-    return bool(row["ok"])
+def prepare_block(batch: dict[str, np.ndarray], num_points: int, **kwargs) -> dict[str, np.ndarray]:
+    """:func:`prepare_row` over one block of files (``batch``: ``bytes`` and ``path``
+    columns of B files), the good rows stacked column by column and the bad ones dropped.
+
+    One call and one Arrow conversion per block instead of per row (each row holds four
+    (K, 3) arrays; converting them one row at a time cost more than their FPS here).
+    """
+    rows = [
+        prepare_row({"bytes": data, "path": path}, num_points, **kwargs)
+        for data, path in zip(batch["bytes"], batch["path"], strict=True)
+    ]
+    good = [row for row in rows if row["ok"]] or [empty_row("", num_points, "")]
+    columns = {key: np.stack([row[key] for row in good]) for key in good[0]}
+    if not good[0]["ok"]:  # every file of the block was bad: an empty block, same schema
+        columns = {key: value[:0] for key, value in columns.items()}
+    return columns
 
 
 def epoch_order(paths: Sequence[str], num_passes: int, seed: int) -> list[str]:
@@ -246,8 +260,12 @@ def scan_dataset(
         num_cpus=ray_config.cpus_per_data_task,
         **reader_kwargs,
     )
-    ds = ds.map(
-        prepare_row,
+    # A whole block per call (batch_size=None), at the read's CPU share (the default of
+    # 1 CPU would starve a 2-core box), so read and preparation fuse into one task.
+    return ds.map_batches(
+        prepare_block,
+        batch_size=None,
+        batch_format="numpy",
         fn_kwargs={
             "num_points": num_points,
             "base_seed": base_seed,
@@ -257,8 +275,6 @@ def scan_dataset(
         },
         num_cpus=ray_config.cpus_per_data_task,
     )
-    # Same CPU share as the map (the default of 1 CPU would starve a 2-core box), so they fuse.
-    return ds.filter(_is_ok, num_cpus=ray_config.cpus_per_data_task)
 
 
 def build_datasets(config: JobConfig, ledger=None) -> tuple[dict[str, ray.data.Dataset], ScanPools]:
