@@ -1,6 +1,7 @@
 """Ray service throughput, each ratio measured side by side in one run.
 
-1. Ray Data streaming (read + decode + FPS views, into a Train worker) vs a plain local
+1. Ray Data streaming (read + decode + FPS views, into a Train worker; 0.5 and 0.25 CPU
+   per data task) vs a plain local
    loop over the same files, alternated and paired (target >= 0.8).
 2. Per-worker training throughput, 2 Train workers vs 1 (0.75 CPU each; overhead <= 20 %).
    On 2 cores a lone worker also gets the idle core for Ray's own processes, so the 1-worker
@@ -184,29 +185,45 @@ def _stream_into_worker(config, paths: list[str]) -> tuple[float, float]:
     )
 
 
+# CPU shares of one Ray Data task: 0.5 is the default (and the semi / omni jobs'); 0.25 is
+# the smoke job's, which fits 2 workers and a GMF actor on 2 CPUs but lets Ray Data run twice
+# as many tasks at once, each in its own worker process, on the same 2 cores.
+DATA_TASK_CPUS = (0.5, 0.25)
+
+
 def bench_data(config, paths: list[str], repeats: int) -> list[tuple[str, float, float]]:
-    """Local loop and Ray Data, alternated ``repeats`` times: this shared machine's speed
-    drifts by several times within minutes, so each ratio pairs a local pass with the Ray
-    run right after it, and the rows give medians."""
+    """Local loop and Ray Data (once per :data:`DATA_TASK_CPUS` share), alternated
+    ``repeats`` times: this shared machine's speed drifts by several times within minutes,
+    so each ratio pairs a local pass with the Ray runs right after it, and the rows give
+    medians."""
     from omnipq.distributed.data import prepare_row
 
     k = config.model.num_points
-    local, total, steady = [], [], []
+    local = []
+    ray_rates = {share: ([], []) for share in DATA_TASK_CPUS}  # share -> (total, steady)
     for _ in range(repeats):
         start = time.perf_counter()
         for path in paths:  # the plain loop: read, decode, sample two views
             prepare_row({"bytes": Path(path).read_bytes(), "path": path}, k, 0, False, False)
         local.append(len(paths) / (time.perf_counter() - start))  # one epoch: no start-up
-        rate_total, rate_steady = _stream_into_worker(config, paths)
-        total.append(rate_total)
-        steady.append(rate_steady)
-    return paired_median_rows(
-        ("local loop (read+decode+2 FPS views)", local),
-        [
-            ("Ray Data into 1 Train worker, 4 epochs incl. start-up", total),
-            ("Ray Data into 1 Train worker, steady state (epochs 2-4)", steady),
-        ],
-    )
+        for share, (total, steady) in ray_rates.items():
+            shared = replace(config, ray=replace(config.ray, cpus_per_data_task=share))
+            rate_total, rate_steady = _stream_into_worker(shared, paths)
+            total.append(rate_total)
+            steady.append(rate_steady)
+    others = []
+    for share, (total, steady) in ray_rates.items():
+        others += [
+            (
+                f"Ray Data ({share} CPU per task) into 1 Train worker, 4 epochs incl. start-up",
+                total,
+            ),
+            (
+                f"Ray Data ({share} CPU per task) into 1 Train worker, steady state (epochs 2-4)",
+                steady,
+            ),
+        ]
+    return paired_median_rows(("local loop (read+decode+2 FPS views)", local), others)
 
 
 def bench_split(config, paths: list[str], repeats: int) -> list[tuple[str, float, float]]:
@@ -343,7 +360,7 @@ def main() -> int:
             f"train.num_steps={steps}",
             f"train.checkpoint_every={steps}",
             f"synthesize.train.num_scans={16 if args.quick else 32}",
-            "ray.cpus_per_data_task=0.25",
+            "ray.cpus_per_data_task=0.5",  # the default; bench_data also measures 0.25
             "ray.cpus_per_gmf_actor=0.25",
         ],
     )
