@@ -1,8 +1,8 @@
 """Ray service throughput, each ratio measured side by side in one run.
 
 1. Ray Data streaming (read + decode + FPS views, into a Train worker; 0.5 and 0.25 CPU
-   per data task) vs a plain local
-   loop over the same files, alternated and paired (target >= 0.8).
+   per data task) vs a plain local loop over the same files, alternated and paired
+   (target >= 0.8).
 2. Per-worker training throughput, 2 Train workers vs 1 (0.75 CPU each; overhead <= 20 %).
    On 2 cores a lone worker also gets the idle core for Ray's own processes, so the 1-worker
    run is measured twice: alone, and beside a task doing a worker's compute (no DDP), which
