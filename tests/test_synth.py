@@ -301,7 +301,9 @@ def test_cli_handlers_synth_then_viz(tmp_path, capsys):
     from omnipq.viz import run_viz
 
     out = tmp_path / "data"
-    run_synth(argparse.Namespace(domain="arkit", num_scans=1, seed=2, out=str(out)))
+    run_synth(
+        argparse.Namespace(domain="arkit", num_scans=1, seed=2, out=str(out), random_yaw=None)
+    )
     path = out / "synth-arkit-2-00000.npz"
     scan = read_scan(str(path))
     pred = np.column_stack([scan.walls, np.full(len(scan.walls), 0.7)])
