@@ -18,6 +18,7 @@ from omnipq.distributed.data import (  # noqa: E402
     epoch_order,
     labelled_split,
     passes_for_run,
+    prepare_block,
     resolve_pools,
     scan_dataset,
 )
@@ -51,6 +52,32 @@ def test_passes_for_run_covers_the_run():
     assert passes_for_run(30, 8, 100) == 28
     assert passes_for_run(30, 8, 100, cap=10) == 10
     assert passes_for_run(0, 8, 100) == 1 and passes_for_run(1000, 4, 1) == 2
+
+
+def test_prepare_block_keeps_the_good_rows_of_a_block_in_order(tmp_path):
+    from omnipq.data.store import encode_scan
+
+    rng = np.random.default_rng(1)
+    scans = [
+        Scan(scan_id=f"s{i}", points=rng.normal(size=(500, 3)).astype(np.float32)) for i in range(3)
+    ]
+    data = [encode_scan(scans[0]), b"not an npz", encode_scan(scans[1]), encode_scan(scans[2])]
+    paths = [str(tmp_path / f"{name}.npz") for name in ("s0", "bad", "s1", "s2")]
+    block = {"bytes": np.array(data, dtype=object), "path": np.array(paths)}
+    kwargs = dict(num_points=64, base_seed=0, drop_walls=True, need_normals=False)
+    columns = prepare_block(block, **kwargs)
+    assert list(columns["scan_id"]) == ["s0", "s1", "s2"] and columns["ok"].all()
+    assert list(columns["path"]) == [paths[0], paths[2], paths[3]]
+    assert columns["student_points"].shape == (3, 64, 3) and columns["walls"].shape[0] == 3
+    for i, scan in enumerate(scans):  # every view point is one of the scan's own points
+        view = columns["student_points"][i].astype(np.float64)
+        nearest = np.min(np.linalg.norm(view[:, None] - scan.points[None], axis=-1), axis=1)
+        assert nearest.max() < 1e-6
+    bad = prepare_block(
+        {"bytes": np.array([b"x"], dtype=object), "path": np.array(["b"])}, **kwargs
+    )
+    assert set(bad) == set(columns)
+    assert all(bad[k].shape == (0, *columns[k].shape[1:]) for k in columns)
 
 
 @pytest.fixture(scope="module")

@@ -195,8 +195,8 @@ def prepare_block(batch: dict[str, np.ndarray], num_points: int, **kwargs) -> di
     """:func:`prepare_row` over one block of files (``batch``: ``bytes`` and ``path``
     columns of B files), the good rows stacked column by column and the bad ones dropped.
 
-    One call and one Arrow conversion per block instead of per row (each row holds four
-    (K, 3) arrays; converting them one row at a time cost more than their FPS here).
+    One call and one Arrow conversion per block instead of one per row (each row holds four
+    (K, 3) arrays). A block of bad files only gives an empty block of the same schema.
     """
     rows = [
         prepare_row({"bytes": data, "path": path}, num_points, **kwargs)
