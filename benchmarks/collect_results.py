@@ -14,10 +14,10 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SECTIONS = [
-    ("long10/semi", "Semi-supervised at 10 % labels from a trained baseline (grid long10)"),
+    ("semi", "Semi- and omni-supervised experiments (grid long10: 3000-step pretraining)"),
     ("long10_analysis", "What the long10 grid shows"),
-    ("semi", "Semi- and omni-supervised experiments (Tables 1-5 in shape)"),
-    ("semi_analysis", "What the semi- and omni-supervised grid shows so far"),
+    ("priority/semi", "The first grid (priority.toml: 800-step pretraining), superseded"),
+    ("semi_analysis", "What the 800-step grid showed"),
     ("semi_followups", "Semi/omni follow-ups: omni continuation at a small LR, GMF extent rule"),
     ("demo", "The demo run"),
     ("supervised", "Supervised learning curve (small model, 100 % labels)"),

@@ -86,6 +86,8 @@ class GridSpec:
     # The learning rates of every cell that continues a pretrain checkpoint, as a multiple
     # of the base job's: 1.0 restarts the cosine schedule at the pretraining rates.
     continuation_lr_scale: float = 1.0
+    # Where semi.json / semi.md / the plot go (empty: the folder above the cells folder).
+    results_dir: str = ""
 
 
 @dataclass(frozen=True)
@@ -128,6 +130,7 @@ def load_grid(path: str | Path) -> GridSpec:
         num_arkit_val=int(data.get("num_arkit_val", 50)),
         overrides=values.get("overrides", {}),
         continuation_lr_scale=float(grid.get("continuation_lr_scale", 1.0)),
+        results_dir=str(grid.get("results_dir", "")),
     )
 
 
@@ -241,9 +244,10 @@ def stale_keys(stored: dict, current: dict, prefix: str = "") -> list[str]:
     """The dotted config keys whose values differ between a finished cell and its spec now.
 
     Keys of only one side are not compared: a field added to the config since the cell ran
-    has a default that keeps the old behaviour."""
+    has a default that keeps the old behaviour. Nor is ``run`` (the cell's name and folder):
+    a finished cell moved into another grid's folder ran the same training."""
     keys = []
-    for key in sorted(set(stored) & set(current)):
+    for key in sorted(set(stored) & set(current) - ({"run"} if not prefix else set())):
         a, b = stored.get(key), current.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             keys += stale_keys(a, b, f"{prefix}{key}.")
@@ -578,7 +582,7 @@ def run_experiment(args) -> int:
     spec = load_grid(args.grid)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results_dir = out.parent
+    results_dir = Path(spec.results_dir) if spec.results_dir else out.parent
     if getattr(args, "students", False):
         for cell in selected_cells(spec, args.only):
             folder = out / cell.name

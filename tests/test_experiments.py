@@ -78,6 +78,9 @@ def test_stale_keys_names_changed_values_only():
     # A field added to the config since the cell ran is not a change.
     assert stale_keys(stored, {**current, "loss": {"corner_weight": 0.0}}) == ["optim.lr"]
     assert stale_keys(stored, stored) == []
+    # Where and under what name a cell ran is not what it ran.
+    moved = {**stored, "run": {"out_dir": "elsewhere/cells"}}
+    assert stale_keys(moved, {**stored, "run": {"out_dir": "here/cells"}}) == []
 
 
 def test_only_keeps_the_pretrain_cells_it_needs():
