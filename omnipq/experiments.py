@@ -395,15 +395,17 @@ def _cell_text(values: list[float]) -> str:
     return f"{100 * median:.1f} ± {100 * spread:.1f} (n={len(values)})"
 
 
-def paired_differences(table: dict) -> list[tuple[str, str, list[tuple[str, float]]]]:
-    """(fraction, method, [(seed, F1 - baseline F1)]) for every method and seed that has a
-    baseline of the same seed."""
+def paired_differences(
+    table: dict, reference: str = "baseline"
+) -> list[tuple[str, str, list[tuple[str, float]]]]:
+    """(fraction, method, [(seed, F1 - reference F1)]) for every method and seed that has a
+    ``reference`` cell (a method or ablation of the row) of the same seed."""
     out = []
     for key in sorted(table.get("by_seed", {}), key=float):
         row = table["by_seed"][key]
-        base = row.get("baseline", {})
+        base = row.get(reference, {})
         for method, per_seed in sorted(row.items()):
-            if method == "baseline":
+            if method in ("baseline", reference):
                 continue
             diffs = [
                 (seed, f1 - base[seed]) for seed, f1 in sorted(per_seed.items()) if seed in base
@@ -444,16 +446,17 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             "|---|" + "---|" * len(spec.methods),
         ]
         lines += _fraction_rows(student["fractions"], spec)
-    paired = paired_differences(table)
-    if paired:
-        lines += [
-            "",
-            "Difference to the baseline in F1 points, paired by seed (every method of a seed "
-            "continues the same pretrained checkpoint, so this removes the pretraining spread):",
-            "",
-            "| labelled | method | per seed | mean |",
-            "|---|---|---|---|",
-        ]
+    references = {
+        "baseline": "Difference to the baseline in F1 points, paired by seed (every method of a "
+        "seed continues the same pretrained checkpoint, so this removes the pretraining spread):",
+        "ema_control": "Difference to ema_control (the baseline's own training with an EMA "
+        "teacher, no unlabelled scan): what the unlabelled scans add beyond the averaging:",
+    }
+    for reference, title in references.items():
+        paired = paired_differences(table, reference)
+        if not paired:
+            continue
+        lines += ["", title, "", "| labelled | method | per seed | mean |", "|---|---|---|---|"]
         for key, method, diffs in paired:
             text = ", ".join(f"s{seed}: {100 * d:+.1f}" for seed, d in diffs)
             mean = 100 * sum(d for _, d in diffs) / len(diffs)

@@ -158,6 +158,8 @@ def test_summary_groups_f1_by_row_and_method():
     [ablation, semi] = paired_differences(table)
     assert semi[:2] == ("0.1", "qmt_gmf") and semi[2] == [("0", pytest.approx(0.2))]
     assert ablation[:2] == ("0.1", "ema_control") and ablation[2] == [("1", pytest.approx(0.05))]
+    # Against the EMA control: nothing else ran with seed 1, so no pairs.
+    assert paired_differences(table, "ema_control") == []
     json.dumps(table)
 
 
