@@ -202,7 +202,7 @@ _LABELLED, _UNLABELLED = 1, 2
 class StepInputStream:
     """An infinite, seeded iterator of :class:`StepInputs` starting at ``start_step``.
 
-    Each step takes ``batch_size`` labelled scans and, when a teacher is used,
+    Each step takes ``batch_size`` labelled scans and, for the methods that use unlabelled scans,
     ``num_unlabelled`` unlabelled ones, walking through each set in a fresh
     permutation per epoch. One batch is prepared ahead on a worker thread
     (sampling is numpy/open3d and releases the GIL), overlapping the train step.
@@ -242,16 +242,16 @@ class StepInputStream:
     def from_config(
         cls, data: LocalData, config: JobConfig, start_step: int = 0, prefetch: bool = True
     ) -> StepInputStream:
-        teacher = uses_unlabelled(config.semi.method)
+        with_unlabelled = uses_unlabelled(config.semi.method)
         return cls(
             data.labelled,
             data.unlabelled,
             num_points=config.model.num_points,
             batch_size=config.train.batch_size,
             num_unlabelled=(config.semi.unlabelled_per_batch or config.train.batch_size)
-            if teacher
+            if with_unlabelled
             else 0,
-            with_teacher_view=teacher,
+            with_teacher_view=with_unlabelled,
             seed=config.train.seed,
             start_step=start_step,
             prefetch=prefetch,
