@@ -32,7 +32,7 @@ from pathlib import Path
 
 import tomllib
 
-from omnipq.config import config_to_dict, load_config, merge_dicts
+from omnipq.config import config_to_dict, load_config, merge_dicts, uses_unlabelled
 
 log = logging.getLogger(__name__)
 
@@ -206,7 +206,9 @@ def cell_overrides(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Pat
     if cell.setting == "omni":
         data = {
             "train": folders["scannet_train"],
-            "unlabelled": folders["arkit_train"] if cell.method != "supervised" else "",
+            # The arkit-like pool only where the method reads unlabelled scans (not the
+            # labelled-only row nor its EMA control).
+            "unlabelled": folders["arkit_train"] if uses_unlabelled(cell.method) else "",
             "val": folders["arkit_val"],
             "labelled_fraction": 1.0,
         }
