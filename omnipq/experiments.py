@@ -351,6 +351,7 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
         "ablations": {},
         "strict": {"fractions": {}},
         "by_seed": {},  # fraction -> method -> seed -> F1, for differences paired by seed
+        "omni_by_seed": {},  # method -> seed -> F1, likewise for the omni row
         # The same cells scored with the student weights (the baseline has no teacher: its
         # own F1); only cells whose student was scored (``evaluate_student``).
         "student": {"fractions": {}, "omni": {}, "ablations": {}},
@@ -372,6 +373,7 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
         elif r["setting"] == "omni":
             name = "labelled_only" if r["method"] == "supervised" else r["method"]
             table["omni"].setdefault(name, []).append(final_f1(r))
+            table["omni_by_seed"].setdefault(name, {})[str(r["seed"])] = final_f1(r)
             student = _student_f1(r)
             if student is not None:
                 table["student"]["omni"].setdefault(name, []).append(student)
@@ -398,16 +400,18 @@ def _cell_text(values: list[float]) -> str:
 
 
 def paired_differences(
-    table: dict, reference: str = "baseline"
+    table: dict, reference: str = "baseline", omni: bool = False
 ) -> list[tuple[str, str, list[tuple[str, float]]]]:
     """(fraction, method, [(seed, F1 - reference F1)]) for every method and seed that has a
-    ``reference`` cell (a method or ablation of the row) of the same seed."""
+    ``reference`` cell (a method or ablation of the row) of the same seed; with ``omni``
+    the omni row's (its fraction given as "omni", its baseline called labelled_only)."""
+    rows = {"omni": table.get("omni_by_seed", {})} if omni else table.get("by_seed", {})
     out = []
-    for key in sorted(table.get("by_seed", {}), key=float):
-        row = table["by_seed"][key]
+    for key in sorted(rows, key=lambda k: 0.0 if omni else float(k)):
+        row = rows[key]
         base = row.get(reference, {})
         for method, per_seed in sorted(row.items()):
-            if method in ("baseline", reference):
+            if method in ("baseline", "labelled_only", reference):
                 continue
             diffs = [
                 (seed, f1 - base[seed]) for seed, f1 in sorted(per_seed.items()) if seed in base
@@ -415,6 +419,14 @@ def paired_differences(
             if diffs:
                 out.append((key, method, diffs))
     return out
+
+
+def _seed_text(diffs: list[tuple[str, float]]) -> str:
+    return ", ".join(f"s{seed}: {100 * d:+.1f}" for seed, d in diffs)
+
+
+def _mean_text(diffs: list[tuple[str, float]]) -> str:
+    return f"{100 * sum(d for _, d in diffs) / len(diffs):+.1f}"
 
 
 def _fraction_rows(fractions: dict, spec: GridSpec) -> list[str]:
@@ -459,10 +471,10 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
         if not paired:
             continue
         lines += ["", title, "", "| labelled | method | per seed | mean |", "|---|---|---|---|"]
-        for key, method, diffs in paired:
-            text = ", ".join(f"s{seed}: {100 * d:+.1f}" for seed, d in diffs)
-            mean = 100 * sum(d for _, d in diffs) / len(diffs)
-            lines.append(f"| {float(key) * 100:g} % | {method} | {text} | {mean:+.1f} |")
+        lines += [
+            f"| {float(key) * 100:g} % | {method} | {_seed_text(diffs)} | {_mean_text(diffs)} |"
+            for key, method, diffs in paired
+        ]
     if table["omni"]:
         lines += [
             "",
@@ -475,6 +487,19 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             f"| {k} | {_cell_text(v)} (student: {_cell_text(omni_student.get(k, []))}) |"
             for k, v in table["omni"].items()
         ]
+        omni_references = {
+            "labelled_only": "Omni, difference to labelled_only in F1 points, paired by seed:",
+            "supervised_ema": "Omni, difference to supervised_ema (labelled_only's training "
+            "with an EMA teacher, no arkit-like scan): what the unlabelled domain adds:",
+        }
+        for reference, title in omni_references.items():
+            paired = paired_differences(table, reference, omni=True)
+            if paired:
+                lines += ["", title, "", "| method | per seed | mean |", "|---|---|---|"]
+                lines += [
+                    f"| {method} | {_seed_text(diffs)} | {_mean_text(diffs)} |"
+                    for _, method, diffs in paired
+                ]
     if table["ablations"]:
         lines += ["", f"Ablations at {spec.ablation_fraction * 100:g} % labels:", ""]
         lines += ["| variant | F1 | student F1 |", "|---|---|---|"]

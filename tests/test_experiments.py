@@ -14,6 +14,7 @@ from omnipq.experiments import (
     ensure_datasets,
     grid_cells,
     load_grid,
+    markdown_tables,
     paired_differences,
     selected_cells,
     stale_keys,
@@ -47,6 +48,8 @@ def test_overrides_select_data_and_start_point(tmp_path):
     assert omni["data"]["val"] == folders["arkit_val"]
     baseline = cell_overrides(Cell("omni", "supervised", 1.0, 0), spec, folders, tmp_path)
     assert baseline["data"]["unlabelled"] == ""  # labelled domain only
+    control = cell_overrides(Cell("omni", "supervised_ema", 1.0, 0), spec, folders, tmp_path)
+    assert control["data"]["unlabelled"] == "" and control["semi"]["method"] == "supervised_ema"
     pretrain = cell_overrides(Cell("pretrain", "supervised", 0.1, 0), spec, folders, tmp_path)
     assert (
         pretrain["train"]["num_steps"] == spec.pretrain_steps
@@ -140,6 +143,8 @@ def test_summary_groups_f1_by_row_and_method():
             result("pretrain", "supervised", 0.1, 0, 0.1),
             result("omni", "supervised", 1.0, 0, 0.1),
             result("omni", "qmt_gmf", 1.0, 0, 0.2),
+            result("omni", "qmt_gmf", 1.0, 1, 0.3),
+            result("omni", "supervised_ema", 1.0, 1, 0.25),
             {
                 **result("ablation", "supervised_ema", 0.1, 1, 0.35, "ema_control"),
                 "student_eval": {"f1": 0.25},
@@ -148,7 +153,11 @@ def test_summary_groups_f1_by_row_and_method():
         spec,
     )
     assert table["fractions"]["0.1"] == {"baseline": [0.2, 0.3], "qmt_gmf": [0.4]}
-    assert table["omni"] == {"labelled_only": [0.1], "qmt_gmf": [0.2]}
+    assert table["omni"] == {
+        "labelled_only": [0.1],
+        "qmt_gmf": [0.2, 0.3],
+        "supervised_ema": [0.25],
+    }
     # Student weights: the baseline's own F1 (no teacher), the stored student score otherwise.
     assert table["student"]["fractions"]["0.1"] == {"baseline": [0.2, 0.3], "qmt_gmf": [0.5]}
     assert table["ablations"] == {"ema_control": [0.35]}
@@ -160,6 +169,13 @@ def test_summary_groups_f1_by_row_and_method():
     assert ablation[:2] == ("0.1", "ema_control") and ablation[2] == [("1", pytest.approx(0.05))]
     # Against the EMA control: nothing else ran with seed 1, so no pairs.
     assert paired_differences(table, "ema_control") == []
+    # The omni row pairs likewise: qmt_gmf s0 with labelled_only s0, s1 with the EMA control.
+    [(_, method, diffs)] = paired_differences(table, "labelled_only", omni=True)
+    assert method == "qmt_gmf" and diffs == [("0", pytest.approx(0.1))]
+    paired = paired_differences(table, "supervised_ema", omni=True)
+    assert [(m, d) for _, m, d in paired] == [("qmt_gmf", [("1", pytest.approx(0.05))])]
+    text = markdown_tables(table, spec)
+    assert "| qmt_gmf | s0: +10.0 | +10.0 |" in text and "| qmt_gmf | s1: +5.0 | +5.0 |" in text
     json.dumps(table)
 
 
