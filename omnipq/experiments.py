@@ -450,7 +450,8 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
     ]
     lines += _fraction_rows(table["fractions"], spec)
     student = table.get("student", {})
-    if any(len(row) > 1 for row in student.get("fractions", {}).values()):
+    # Only where some method has a teacher (the baseline's student row is its own F1).
+    if any(set(row) - {"baseline"} for row in student.get("fractions", {}).values()):
         lines += [
             "",
             "The same cells scored with the student weights (the numbers above are the EMA "

@@ -176,6 +176,13 @@ def test_summary_groups_f1_by_row_and_method():
     assert [(m, d) for _, m, d in paired] == [("qmt_gmf", [("1", pytest.approx(0.05))])]
     text = markdown_tables(table, spec)
     assert "| qmt_gmf | s0: +10.0 | +10.0 |" in text and "| qmt_gmf | s1: +5.0 | +5.0 |" in text
+    # A row of one teacher method still gets its student table; a baseline alone does not.
+    alone = summarize(
+        [{**result("semi", "qmt_gmf", 0.1, 0, 0.4), "student_eval": {"f1": 0.5}}], spec
+    )
+    assert "student weights" in markdown_tables(alone, spec)
+    baseline = summarize([result("semi", "supervised", 0.1, 0, 0.2)], spec)
+    assert "student weights" not in markdown_tables(baseline, spec)
     json.dumps(table)
 
 
