@@ -10,6 +10,8 @@ values (Hungarian assignment, the mixture fit) run on the CPU by design and are 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -20,6 +22,7 @@ from omnipq.semi.ema import create_teacher, update_teacher
 from omnipq.semi.qmt import consistency_loss
 
 META = torch.device("meta")
+JOB = Path(__file__).resolve().parents[1] / "jobs" / "experiment.toml"
 
 
 def _fields(prediction) -> list[torch.Tensor]:
@@ -27,7 +30,7 @@ def _fields(prediction) -> list[torch.Tensor]:
 
 
 def test_model_transforms_consistency_and_ema_stay_on_the_input_device():
-    config = load_config("jobs/experiment.toml", {}).model
+    config = load_config(JOB, {}).model
     student = build_model(config).to(META)
     teacher = create_teacher(student)
     points = torch.randn(2, config.num_points, 3, device=META)  # (B, N, 3)
