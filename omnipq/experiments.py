@@ -407,7 +407,7 @@ def paired_differences(
     the omni row's (its fraction given as "omni", its baseline called labelled_only)."""
     rows = {"omni": table.get("omni_by_seed", {})} if omni else table.get("by_seed", {})
     out = []
-    for key in sorted(rows, key=lambda k: 0.0 if omni else float(k)):
+    for key in rows if omni else sorted(rows, key=float):
         row = rows[key]
         base = row.get(reference, {})
         for method, per_seed in sorted(row.items()):
