@@ -129,7 +129,9 @@ class DataConfig:
 
     train: str = "data/synth-scannet/train"
     val: str = "data/synth-scannet/val"
-    unlabelled: str = ""  # empty: the rest of ``train`` (semi) or nothing (supervised)
+    # empty: the rest of ``train`` (semi; all of it when every scan is labelled) or nothing
+    # (supervised)
+    unlabelled: str = ""
     labelled_fraction: float = 1.0  # first int(N * p) scans of the sorted train ids
     max_val_scans: int = 0  # 0 = all
     # FPS over a 50k-point scan costs ~0.5 s here: a seeded random subsample to this many

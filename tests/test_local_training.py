@@ -79,6 +79,18 @@ def test_local_data_strips_walls_and_counts_bad_files(dataset, tmp_path):
     assert supervised.unlabelled == ()
 
 
+def test_fully_labelled_split_feeds_the_teacher_its_labelled_scans(dataset, tmp_path):
+    # The paper's 100 % row: D_U is empty, so QMT and GMF read the labelled scans, whose
+    # walls still supervise the student but never reach the teacher terms.
+    config = job(dataset, tmp_path, "qmt_gmf")
+    data = load_local_data(replace(config, data=replace(config.data, labelled_fraction=1.0)))
+    ids = ["room00", "room01", "room02", "room03"]
+    assert [s.scan_id for s in data.labelled] == ids
+    assert [s.scan_id for s in data.unlabelled] == ids
+    assert all(s.walls is not None for s in data.labelled)
+    assert all(s.walls is None and s.normals is not None for s in data.unlabelled)
+
+
 def test_parse_overrides_reads_toml_literals():
     got = parse_overrides(
         [

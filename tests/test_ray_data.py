@@ -38,6 +38,17 @@ def test_labelled_split_is_first_int_n_p_of_sorted_ids():
     assert labelled == ids[: int(7 * 0.3)] and rest == ids[int(7 * 0.3) :]
 
 
+def test_pools_of_a_fully_labelled_split_give_the_teacher_all_of_train(tmp_path):
+    for i in (2, 0, 1):
+        (tmp_path / f"scene{i:04d}_00.npz").write_bytes(b"")  # only the names are read
+    names = [f"scene{i:04d}_00.npz" for i in range(3)]
+    semi = resolve_pools(DataConfig(train=str(tmp_path), labelled_fraction=0.5), "qmt")
+    assert [Path(p).name for p in semi.unlabelled] == names[1:]  # the rest, disjoint
+    full = resolve_pools(DataConfig(train=str(tmp_path), labelled_fraction=1.0), "qmt_gmf")
+    assert full.unlabelled == full.labelled and [Path(p).name for p in full.labelled] == names
+    assert resolve_pools(DataConfig(train=str(tmp_path)), "supervised").unlabelled == []
+
+
 def test_epoch_order_is_a_sequence_of_distinct_seeded_permutations():
     paths = [f"/d/s{i}.npz" for i in range(20)]
     order = epoch_order(paths, 3, seed=7)

@@ -32,7 +32,7 @@ from ray.data.collate_fn import NumpyBatchCollateFn
 from omnipq.config import DataConfig, JobConfig, RayConfig, uses_gmf, uses_unlabelled
 from omnipq.data.batch import Batch
 from omnipq.data.scan import MAX_WALLS, WALL_DIM, ScanError
-from omnipq.training.data import split_labelled
+from omnipq.training.data import default_unlabelled, split_labelled
 from omnipq.training.records import StepInputs
 
 log = logging.getLogger(__name__)
@@ -89,7 +89,8 @@ def resolve_pools(config: DataConfig, semi_method: str) -> ScanPools:
     """The labelled and unlabelled file lists of a job's data section.
 
     ``unlabelled`` empty: the rest of ``train`` feeds the teacher in semi-supervised runs
-    and is dropped in supervised ones.
+    (all of ``train`` when every scan is labelled: :func:`default_unlabelled`) and is
+    dropped in supervised ones.
     """
     train_paths, fs = _inner_paths(config.train)
     labelled, rest = labelled_split(train_paths, config.labelled_fraction)
@@ -104,7 +105,7 @@ def resolve_pools(config: DataConfig, semi_method: str) -> ScanPools:
         if (fs is None) != (fs_u is None):
             raise ValueError("data.train and data.unlabelled must live on the same kind of store")
         return ScanPools(labelled, unlabelled, fs)
-    return ScanPools(labelled, rest, fs)
+    return ScanPools(labelled, default_unlabelled(labelled, rest), fs)
 
 
 # ---------------------------------------------------------------- per-scan preprocessing

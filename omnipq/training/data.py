@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -28,6 +29,8 @@ from omnipq.data.preprocess import (
 from omnipq.data.scan import Scan
 from omnipq.data.store import read_folder
 from omnipq.training.records import StepInputs
+
+T = TypeVar("T")
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +63,15 @@ def split_labelled(
     ordered = sorted(scans, key=lambda s: s.scan_id)
     num_labelled = int(len(ordered) * fraction)
     return ordered[:num_labelled], ordered[num_labelled:]
+
+
+def default_unlabelled(labelled: Sequence[T], rest: Sequence[T]) -> list[T]:
+    """The teacher's pool when the job names no unlabelled folder: the rest of the train
+    split, or, when every scan is labelled (the fully-supervised setting, D_U empty), the
+    labelled scans themselves. The paper's 100 % row applies QMT and GMF there too: the
+    consistency and pseudo-label terms then regularise on the labelled scans, seen by those
+    terms without their walls (the caller drops them)."""
+    return list(rest) if rest else list(labelled)
 
 
 def strip_walls(scan: Scan) -> Scan:
@@ -176,7 +188,9 @@ def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
                 key=lambda s: s.scan_id,
             )
         else:
-            unlabelled = rest
+            unlabelled = default_unlabelled(labelled, rest)
+            if not rest:
+                log.info("%s: every scan is labelled; the teacher terms read them too", data.train)
         unlabelled = [strip_walls(s) for s in unlabelled]
         if uses_gmf(method):
             # GMF needs point normals; estimate them once here rather than every step.
