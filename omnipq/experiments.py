@@ -37,6 +37,7 @@ from omnipq.config import config_to_dict, load_config, merge_dicts, uses_unlabel
 log = logging.getLogger(__name__)
 
 METHODS = ("supervised", "qmt", "gmf", "qmt_gmf")
+NO_AUGMENT = {"flip": False, "rotate": False, "scale": False}
 ABLATIONS = {
     # name: (method, overrides) -- Tables 3-5 of the paper
     "mt_plain": ("qmt", {"semi": {"qmt_plain": True}}),
@@ -56,11 +57,15 @@ ABLATIONS = {
     # Not in the paper: the supervised continuation with an EMA teacher that is scored, no
     # unlabelled scan anywhere; what the teachers' averaging alone gives (long10_analysis.md).
     "ema_control": ("supervised_ema", {}),
-    "qmt_gmf_no_transforms": (
-        "qmt_gmf",
-        {"data": {"augment": {"flip": False, "rotate": False, "scale": False}}},
-    ),
+    "qmt_gmf_no_transforms": ("qmt_gmf", {"data": {"augment": NO_AUGMENT}}),
+    # The control of the transforms ablation: one T per scene serves the labelled scans'
+    # augmentation and the teacher-student pair (``train_step``), so switching the
+    # transforms off also stops augmenting the labelled scans. This is ema_control with the
+    # labelled scans unaugmented, the reference qmt_gmf_no_transforms is paired with.
+    "ema_control_no_augment": ("supervised_ema", {"data": {"augment": NO_AUGMENT}}),
 }
+# Each ablation whose matched control is not ema_control: (variant, control).
+MATCHED_CONTROLS = (("qmt_gmf_no_transforms", "ema_control_no_augment"),)
 
 
 @dataclass(frozen=True)
@@ -475,6 +480,28 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
         lines += [
             f"| {float(key) * 100:g} % | {method} | {_seed_text(diffs)} | {_mean_text(diffs)} |"
             for key, method, diffs in paired
+        ]
+    controlled = [
+        (key, method, diffs)
+        for variant, control in MATCHED_CONTROLS
+        for key, method, diffs in paired_differences(table, control)
+        if method == variant
+    ]
+    if controlled:
+        lines += [
+            "",
+            "Difference to each ablation's matched control (the same training without the "
+            "unlabelled scans; for qmt_gmf_no_transforms, ema_control with the labelled scans "
+            "unaugmented too):",
+            "",
+            "| labelled | method | control | per seed | mean |",
+            "|---|---|---|---|---|",
+        ]
+        controls = dict(MATCHED_CONTROLS)
+        lines += [
+            f"| {float(key) * 100:g} % | {method} | {controls[method]} | {_seed_text(diffs)} "
+            f"| {_mean_text(diffs)} |"
+            for key, method, diffs in controlled
         ]
     if table["omni"]:
         lines += [

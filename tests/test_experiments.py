@@ -186,6 +186,37 @@ def test_summary_groups_f1_by_row_and_method():
     json.dumps(table)
 
 
+def test_transforms_ablation_is_paired_with_its_unaugmented_control():
+    spec = load_grid(ROOT / "benchmarks/grids/long10.toml")
+
+    def ablation(variant, method, seed, f1):
+        return {
+            "setting": "ablation",
+            "method": method,
+            "fraction": 0.1,
+            "seed": seed,
+            "variant": variant,
+            "summary": {"final_eval": {"f1": f1, "strict_f1": f1}},
+        }
+
+    table = summarize(
+        [
+            ablation("qmt_gmf_no_transforms", "qmt_gmf", 0, 0.30),
+            ablation("qmt_gmf_no_transforms", "qmt_gmf", 1, 0.20),
+            ablation("ema_control_no_augment", "supervised_ema", 0, 0.25),
+            ablation("ema_control_no_augment", "supervised_ema", 1, 0.22),
+            ablation("ema_control", "supervised_ema", 0, 0.10),
+        ],
+        spec,
+    )
+    text = markdown_tables(table, spec)
+    row = "| 10 % | qmt_gmf_no_transforms | ema_control_no_augment | s0: +5.0, s1: -2.0 | +1.5 |"
+    assert row in text
+    # Only the transforms ablation is listed against the unaugmented control.
+    after = text.split("matched control")[1]
+    assert [line for line in after.splitlines() if line.startswith("| 10 %")] == [row]
+
+
 @pytest.mark.slow
 def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch, caplog):
     import argparse
