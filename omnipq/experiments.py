@@ -400,6 +400,8 @@ def _cell_text(values: list[float]) -> str:
     if not values:
         return "-"
     median = statistics.median(values)
+    if len(values) == 1:
+        return f"{100 * median:.1f} (n=1)"  # one seed has no spread to show
     spread = (max(values) - min(values)) / 2
     return f"{100 * median:.1f} ± {100 * spread:.1f} (n={len(values)})"
 

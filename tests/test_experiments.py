@@ -175,6 +175,7 @@ def test_summary_groups_f1_by_row_and_method():
     paired = paired_differences(table, "supervised_ema", omni=True)
     assert [(m, d) for _, m, d in paired] == [("qmt_gmf", [("1", pytest.approx(0.05))])]
     text = markdown_tables(table, spec)
+    assert "| 10 % | 25.0 ± 5.0 (n=2) | - | - | 40.0 (n=1) |" in text  # one seed: no spread
     assert "| qmt_gmf | s0: +10.0 | +10.0 |" in text and "| qmt_gmf | s1: +5.0 | +5.0 |" in text
     # A row of one teacher method still gets its student table; a baseline alone does not.
     alone = summarize(
