@@ -541,25 +541,53 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
     return "\n".join(lines) + "\n"
 
 
+def common_seed_medians(table: dict, spec: GridSpec) -> dict[str, tuple[int, dict[str, float]]]:
+    """Per label fraction: (n, {method: median F1 over the n seeds that every method of the
+    row has}). A median over other seeds than its neighbours' compares seeds, not methods:
+    the pretrained checkpoints of two seeds differ by up to 12 points at 10 %."""
+    out = {}
+    for key, row in table.get("by_seed", {}).items():
+        per_method = {m: row[table_key(m)] for m in spec.methods if row.get(table_key(m))}
+        if not per_method:
+            continue
+        seeds = set.intersection(*(set(v) for v in per_method.values()))
+        if seeds:
+            medians = {m: statistics.median(v[s] for s in seeds) for m, v in per_method.items()}
+            out[key] = (len(seeds), medians)
+    return out
+
+
 def plot_fractions(table: dict, spec: GridSpec, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    rows = common_seed_medians(table, spec)
+    fractions = sorted(rows, key=float)
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    fractions = sorted(table["fractions"], key=float)
     for method in spec.methods:
-        xs, ys = [], []
-        for key in fractions:
-            values = table["fractions"][key].get(table_key(method))
-            if values:
-                xs.append(100 * float(key))
-                ys.append(100 * statistics.median(values))
-        if xs:
-            ax.plot(xs, ys, marker="o", label=method)
+        keys = [k for k in fractions if method in rows[k][1]]
+        if keys:
+            xs = [100 * float(k) for k in keys]
+            ax.plot(xs, [100 * rows[k][1][method] for k in keys], marker="o", label=method)
+    for key in fractions:
+        ax.annotate(
+            f"n={rows[key][0]}",
+            (100 * float(key), 0),
+            xycoords=("data", "axes fraction"),
+            xytext=(0, 3),
+            textcoords="offset points",
+            ha="center",
+            fontsize=7,
+        )
+    # Log scale: the paper's fractions (5 to 100 %) spread evenly.
+    ax.set_xscale("log")
+    ax.set_xticks([100 * float(k) for k in fractions], [f"{100 * float(k):g}" for k in fractions])
+    ax.minorticks_off()
     ax.set_xlabel("labelled scans (%)")
     ax.set_ylabel("F1 (%)")
+    ax.set_title("median over the seeds each row's methods share (n)", fontsize=8)
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()

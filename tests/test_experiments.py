@@ -10,6 +10,7 @@ from omnipq.experiments import (
     Cell,
     cell_lock,
     cell_overrides,
+    common_seed_medians,
     dataset_folders,
     ensure_datasets,
     grid_cells,
@@ -174,6 +175,9 @@ def test_summary_groups_f1_by_row_and_method():
     assert method == "qmt_gmf" and diffs == [("0", pytest.approx(0.1))]
     paired = paired_differences(table, "supervised_ema", omni=True)
     assert [(m, d) for _, m, d in paired] == [("qmt_gmf", [("1", pytest.approx(0.05))])]
+    # The plot compares methods on the seeds they share: seed 0's baseline, not the median
+    # of seeds 0 and 1.
+    assert common_seed_medians(table, spec) == {"0.1": (1, {"supervised": 0.2, "qmt_gmf": 0.4})}
     text = markdown_tables(table, spec)
     assert "| 10 % | 25.0 ± 5.0 (n=2) | - | - | 40.0 (n=1) |" in text  # one seed: no spread
     assert "| qmt_gmf | s0: +10.0 | +10.0 |" in text and "| qmt_gmf | s1: +5.0 | +5.0 |" in text
