@@ -450,7 +450,8 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
     lines = [
         f"F1 (%) under the standard protocol on the held-out val split; median over seeds ± half "
         f"the range; {spec.pretrain_steps} supervised pretraining steps, then {spec.num_steps} "
-        "steps per method.",
+        "steps per method. Cells of other n are medians over other seeds: compare methods "
+        "by the paired differences below.",
         "",
         "| labelled | " + " | ".join(spec.methods) + " |",
         "|---|" + "---|" * len(spec.methods),
