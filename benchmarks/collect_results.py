@@ -14,7 +14,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SECTIONS = [
-    ("semi", "Semi- and omni-supervised experiments (grid long10: 3000-step pretraining)"),
+    ("semi", "Semi- and omni-supervised experiments (grid long10: 3000-step pretraining, 5-100 %)"),
     ("long10_analysis", "What the long10 grid shows"),
     ("long10_1000/semi", "The 10 % row over 1000 continuation steps (grid long10_1000, seeds 0-1)"),
     ("priority/semi", "The first grid (priority.toml: 800-step pretraining), superseded"),
