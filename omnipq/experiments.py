@@ -64,8 +64,8 @@ ABLATIONS = {
     # labelled scans unaugmented, the reference qmt_gmf_no_transforms is paired with.
     "ema_control_no_augment": ("supervised_ema", {"data": {"augment": NO_AUGMENT}}),
 }
-# Each ablation whose matched control is not ema_control: (variant, control).
-MATCHED_CONTROLS = (("qmt_gmf_no_transforms", "ema_control_no_augment"),)
+# Each ablation whose matched control is not ema_control: variant -> control.
+MATCHED_CONTROLS = {"qmt_gmf_no_transforms": "ema_control_no_augment"}
 
 
 @dataclass(frozen=True)
@@ -486,7 +486,7 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
         ]
     controlled = [
         (key, method, diffs)
-        for variant, control in MATCHED_CONTROLS
+        for variant, control in MATCHED_CONTROLS.items()
         for key, method, diffs in paired_differences(table, control)
         if method == variant
     ]
@@ -500,9 +500,9 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             "| labelled | method | control | per seed | mean |",
             "|---|---|---|---|---|",
         ]
-        controls = dict(MATCHED_CONTROLS)
         lines += [
-            f"| {float(key) * 100:g} % | {method} | {controls[method]} | {_seed_text(diffs)} "
+            f"| {float(key) * 100:g} % | {method} | {MATCHED_CONTROLS[method]} "
+            f"| {_seed_text(diffs)} "
             f"| {_mean_text(diffs)} |"
             for key, method, diffs in controlled
         ]
