@@ -16,7 +16,10 @@ Settings:
 - ``omni``: labelled = all of the scannet-like train split, unlabelled = the
   arkit-like train split, test on the arkit-like val split.
 - ``ablation``: the 10 % semi cell with one component changed (plain Mean
-  Teacher, fixed epsilon filter, transforms off).
+  Teacher, fixed epsilon filter, transforms off). An ablation named in the grid's
+  ``controls`` (the EMA teacher without unlabelled scans) runs at every label
+  fraction and joins each row's table as a column: the reference that tells what
+  the unlabelled scans add from what the teacher's averaging alone gives.
 """
 
 from __future__ import annotations
@@ -93,6 +96,8 @@ class GridSpec:
     continuation_lr_scale: float = 1.0
     # Where semi.json / semi.md / the plot go (empty: the folder above the cells folder).
     results_dir: str = ""
+    # Ablations that also run at every label fraction, as a column of each row.
+    controls: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -117,6 +122,9 @@ class Cell:
 def load_grid(path: str | Path) -> GridSpec:
     values = tomllib.loads(Path(path).read_text())
     grid, data = values.get("grid", {}), values.get("data", {})
+    for name in [*grid.get("ablations", ()), *grid.get("controls", ())]:
+        if name not in ABLATIONS:
+            raise ValueError(f"{path}: unknown ablation {name!r} (known: {', '.join(ABLATIONS)})")
     return GridSpec(
         base_job=grid["base_job"],
         num_steps=int(grid["num_steps"]),
@@ -136,6 +144,7 @@ def load_grid(path: str | Path) -> GridSpec:
         overrides=values.get("overrides", {}),
         continuation_lr_scale=float(grid.get("continuation_lr_scale", 1.0)),
         results_dir=str(grid.get("results_dir", "")),
+        controls=tuple(grid.get("controls", ())),
     )
 
 
@@ -162,6 +171,10 @@ def _method_cells(spec: GridSpec) -> list[Cell]:
     for name in spec.ablations:
         method, _ = ABLATIONS[name]
         cells += [Cell("ablation", method, spec.ablation_fraction, s, name) for s in spec.seeds]
+    for name in spec.controls:
+        method, _ = ABLATIONS[name]
+        controls = [Cell("ablation", method, f, s, name) for s in spec.seeds for f in priority]
+        cells += [c for c in controls if c not in cells]
     return cells
 
 
@@ -362,17 +375,9 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
         "student": {"fractions": {}, "omni": {}, "ablations": {}},
     }
     for r in results:
+        key = f"{r['fraction']:g}"
         if r["setting"] == "semi":
-            key, name = f"{r['fraction']:g}", table_key(r["method"])
-            table["fractions"].setdefault(key, {}).setdefault(name, []).append(final_f1(r))
-            strict = table["strict"]["fractions"].setdefault(key, {})
-            strict.setdefault(name, []).append(final_f1(r, "strict_f1"))
-            by_seed = table["by_seed"].setdefault(key, {}).setdefault(name, {})
-            by_seed[str(r["seed"])] = final_f1(r)
-            student = _student_f1(r)
-            if student is not None:
-                row = table["student"]["fractions"].setdefault(key, {})
-                row.setdefault(name, []).append(student)
+            _add_to_row(table, key, table_key(r["method"]), r)
         elif r["setting"] == "pretrain":
             continue
         elif r["setting"] == "omni":
@@ -383,17 +388,35 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
             if student is not None:
                 table["student"]["omni"].setdefault(name, []).append(student)
         else:
-            # Also paired by seed with the baseline of the ablation's fraction: every variant
-            # continues the same pretrained checkpoint of its seed.
-            table["ablations"].setdefault(r["variant"], []).append(final_f1(r))
-            by_seed = table["by_seed"].setdefault(f"{r['fraction']:g}", {})
-            by_seed.setdefault(r["variant"], {})[str(r["seed"])] = final_f1(r)
-            student = _student_f1(r)
-            if student is not None:
-                table["student"]["ablations"].setdefault(r["variant"], []).append(student)
+            if abs(r["fraction"] - spec.ablation_fraction) < 1e-9:
+                table["ablations"].setdefault(r["variant"], []).append(final_f1(r))
+                student = _student_f1(r)
+                if student is not None:
+                    table["student"]["ablations"].setdefault(r["variant"], []).append(student)
+            if r["variant"] in spec.controls:
+                _add_to_row(table, key, r["variant"], r)
+            else:
+                # Also paired by seed with the baseline of the ablation's fraction: every
+                # variant continues the same pretrained checkpoint of its seed.
+                by_seed = table["by_seed"].setdefault(key, {})
+                by_seed.setdefault(r["variant"], {})[str(r["seed"])] = final_f1(r)
     table["num_steps"] = spec.num_steps
     table["pretrain_steps"] = spec.pretrain_steps
     return table
+
+
+def _add_to_row(table: dict, key: str, name: str, result: dict) -> None:
+    """One cell into its label fraction's row under ``name``: its F1, strict F1, per-seed F1
+    (for the paired differences) and its student's F1."""
+    f1 = final_f1(result)
+    table["fractions"].setdefault(key, {}).setdefault(name, []).append(f1)
+    strict = table["strict"]["fractions"].setdefault(key, {})
+    strict.setdefault(name, []).append(final_f1(result, "strict_f1"))
+    table["by_seed"].setdefault(key, {}).setdefault(name, {})[str(result["seed"])] = f1
+    student = _student_f1(result)
+    if student is not None:
+        row = table["student"]["fractions"].setdefault(key, {})
+        row.setdefault(name, []).append(student)
 
 
 def _cell_text(values: list[float]) -> str:
@@ -436,11 +459,16 @@ def _mean_text(diffs: list[tuple[str, float]]) -> str:
     return f"{100 * sum(d for _, d in diffs) / len(diffs):+.1f}"
 
 
+def _columns(spec: GridSpec) -> tuple[str, ...]:
+    """The columns of the per-fraction tables: the methods, then the controls."""
+    return spec.methods + spec.controls
+
+
 def _fraction_rows(fractions: dict, spec: GridSpec) -> list[str]:
     """One markdown row per label fraction: each method's F1 over seeds."""
     return [
         f"| {float(key) * 100:g} % | "
-        + " | ".join(_cell_text(fractions[key].get(table_key(m), [])) for m in spec.methods)
+        + " | ".join(_cell_text(fractions[key].get(table_key(m), [])) for m in _columns(spec))
         + " |"
         for key in sorted(fractions, key=float)
     ]
@@ -453,8 +481,8 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
         "steps per method. Cells of other n are medians over other seeds: compare methods "
         "by the paired differences below.",
         "",
-        "| labelled | " + " | ".join(spec.methods) + " |",
-        "|---|" + "---|" * len(spec.methods),
+        "| labelled | " + " | ".join(_columns(spec)) + " |",
+        "|---|" + "---|" * len(_columns(spec)),
     ]
     lines += _fraction_rows(table["fractions"], spec)
     student = table.get("student", {})
@@ -465,8 +493,8 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             "The same cells scored with the student weights (the numbers above are the EMA "
             "teacher's for qmt, gmf and qmt_gmf):",
             "",
-            "| labelled | " + " | ".join(spec.methods) + " |",
-            "|---|" + "---|" * len(spec.methods),
+            "| labelled | " + " | ".join(_columns(spec)) + " |",
+            "|---|" + "---|" * len(_columns(spec)),
         ]
         lines += _fraction_rows(student["fractions"], spec)
     references = {
@@ -544,8 +572,9 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
 
 def common_seed_medians(table: dict, spec: GridSpec) -> dict[str, tuple[int, dict[str, float]]]:
     """Per label fraction: (n, {method: median F1 over the n seeds that every method of the
-    row has}). A median over other seeds than its neighbours' compares seeds, not methods:
-    the pretrained checkpoints of two seeds differ by up to 12 points at 10 %."""
+    row has}), with each control that ran on those n seeds too. A median over other seeds
+    than its neighbours' compares seeds, not methods: the pretrained checkpoints of two
+    seeds differ by up to 12 points at 10 %."""
     out = {}
     for key, row in table.get("by_seed", {}).items():
         per_method = {m: row[table_key(m)] for m in spec.methods if row.get(table_key(m))}
@@ -553,6 +582,7 @@ def common_seed_medians(table: dict, spec: GridSpec) -> dict[str, tuple[int, dic
             continue
         seeds = set.intersection(*(set(v) for v in per_method.values()))
         if seeds:
+            per_method |= {c: row[c] for c in spec.controls if seeds <= set(row.get(c, {}))}
             medians = {m: statistics.median(v[s] for s in seeds) for m, v in per_method.items()}
             out[key] = (len(seeds), medians)
     return out
@@ -567,11 +597,13 @@ def plot_fractions(table: dict, spec: GridSpec, path: Path) -> None:
     rows = common_seed_medians(table, spec)
     fractions = sorted(rows, key=float)
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    for method in spec.methods:
+    for method in _columns(spec):
         keys = [k for k in fractions if method in rows[k][1]]
         if keys:
             xs = [100 * float(k) for k in keys]
-            ax.plot(xs, [100 * rows[k][1][method] for k in keys], marker="o", label=method)
+            style = "--" if method in spec.controls else "-"
+            ys = [100 * rows[k][1][method] for k in keys]
+            ax.plot(xs, ys, style, marker="o", label=method)
     for key in fractions:
         ax.annotate(
             f"n={rows[key][0]}",

@@ -222,6 +222,60 @@ def test_transforms_ablation_is_paired_with_its_unaugmented_control():
     assert [line for line in after.splitlines() if line.startswith("| 10 %")] == [row]
 
 
+def test_a_control_runs_once_at_every_fraction_and_joins_each_row(tmp_path):
+    spec = load_grid(ROOT / "benchmarks/grids/long10.toml")
+    assert spec.controls == ("ema_control",) and "ema_control" in spec.ablations
+    names = [c.name for c in grid_cells(spec)]
+    assert len(names) == len(set(names))
+    controls = {n for n in names if n.startswith("ablation-ema_control-")}
+    expected = {f"ablation-ema_control-p{f:g}-s{s}" for f in spec.fractions for s in spec.seeds}
+    assert controls == expected
+
+    def control(fraction, seed, f1):
+        return {
+            "setting": "ablation",
+            "method": "supervised_ema",
+            "fraction": fraction,
+            "seed": seed,
+            "variant": "ema_control",
+            "summary": {"final_eval": {"f1": f1, "strict_f1": f1 / 2}},
+            "student_eval": {"f1": f1 + 0.1},
+        }
+
+    def semi(method, fraction, seed, f1):
+        return {**control(fraction, seed, f1), "setting": "semi", "method": method}
+
+    table = summarize(
+        [
+            semi("supervised", 0.05, 0, 0.20),
+            semi("qmt_gmf", 0.05, 0, 0.26),
+            control(0.05, 0, 0.25),
+            control(0.1, 0, 0.30),
+            semi("supervised", 0.1, 0, 0.28),
+        ],
+        spec,
+    )
+    # The 5 % control is in its row, not in the (10 %) ablation table; the 10 % one in both.
+    assert table["fractions"]["0.05"]["ema_control"] == [0.25]
+    assert table["strict"]["fractions"]["0.05"]["ema_control"] == [0.125]
+    assert table["student"]["fractions"]["0.05"]["ema_control"] == [pytest.approx(0.35)]
+    assert table["ablations"] == {"ema_control": [0.30]}
+    assert table["fractions"]["0.1"]["ema_control"] == [0.30]
+    assert common_seed_medians(table, spec)["0.05"] == (
+        1,
+        {"supervised": 0.20, "qmt_gmf": 0.26, "ema_control": 0.25},
+    )
+    text = markdown_tables(table, spec)
+    assert "| labelled | supervised | qmt_gmf | qmt | gmf | ema_control |" in text
+    assert "| 5 % | 20.0 (n=1) | 26.0 (n=1) | - | - | 25.0 (n=1) |" in text
+    # qmt_gmf against the control of its own fraction and seed: +1.0 at 5 %.
+    assert "| 5 % | qmt_gmf | s0: +1.0 | +1.0 |" in text.split("Difference to ema_control")[1]
+    grid = tmp_path / "grid.toml"
+    grid.write_text('[grid]\nbase_job = "x"\nnum_steps = 1\ncontrols = ["ema_contrl"]\n')
+    with pytest.raises(ValueError, match="unknown ablation 'ema_contrl'"):
+        load_grid(grid)
+
+
 @pytest.mark.slow
 def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch, caplog):
     import argparse
