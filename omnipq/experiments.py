@@ -66,9 +66,17 @@ ABLATIONS = {
     # transforms off also stops augmenting the labelled scans. This is ema_control with the
     # labelled scans unaugmented, the reference qmt_gmf_no_transforms is paired with.
     "ema_control_no_augment": ("supervised_ema", {"data": {"augment": NO_AUGMENT}}),
+    # ema_control again from the same checkpoint with another random stream (batches, FPS
+    # samples, transforms; every seed's cell uses train.seed 1000): its difference to
+    # ema_control is the run-to-run noise of one continuation, the floor of every paired
+    # difference of the tables.
+    "ema_control_restream": ("supervised_ema", {"train": {"seed": 1000}}),
 }
 # Each ablation whose matched control is not ema_control: variant -> control.
-MATCHED_CONTROLS = {"qmt_gmf_no_transforms": "ema_control_no_augment"}
+MATCHED_CONTROLS = {
+    "qmt_gmf_no_transforms": "ema_control_no_augment",
+    "ema_control_restream": "ema_control",
+}
 
 
 @dataclass(frozen=True)
@@ -523,7 +531,8 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             "",
             "Difference to each ablation's matched control (the same training without the "
             "unlabelled scans; for qmt_gmf_no_transforms, ema_control with the labelled scans "
-            "unaugmented too):",
+            "unaugmented too; for ema_control_restream, ema_control itself, so its row is the "
+            "run-to-run noise of one continuation):",
             "",
             "| labelled | method | control | per seed | mean |",
             "|---|---|---|---|---|",
