@@ -72,7 +72,8 @@ ABLATIONS = {
     # difference of the tables.
     "ema_control_restream": ("supervised_ema", {"train": {"seed": 1000}}),
 }
-# Each ablation whose matched control is not ema_control: variant -> control.
+# Ablations listed against one control of their own in the matched-control table:
+# variant -> control.
 MATCHED_CONTROLS = {
     "qmt_gmf_no_transforms": "ema_control_no_augment",
     "ema_control_restream": "ema_control",
