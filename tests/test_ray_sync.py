@@ -48,8 +48,10 @@ def _worker(rank: int, world: int, port: int, queue) -> None:
     before = module_digest(teacher)
     synchronize_teacher_buffers(teacher)
     bn = teacher[1]
+    # numpy arrays travel by value: a torch tensor would travel as a shared-memory file
+    # descriptor that dies with this process if it exits before the parent reads the queue.
     queue.put(
-        (rank, before, module_digest(teacher), bn.running_mean.clone(), bn.running_var.clone())
+        (rank, before, module_digest(teacher), bn.running_mean.numpy(), bn.running_var.numpy())
     )
     dist.destroy_process_group()
 
@@ -81,5 +83,5 @@ def test_teacher_buffers_bit_identical_after_sync():
     variances = np.stack([s[1] for s in stats])
     expected_mean = means.mean(0)
     expected_var = variances.mean(0) + ((means - expected_mean) ** 2).mean(0)
-    np.testing.assert_allclose(mean0.numpy(), expected_mean, rtol=1e-5)
-    np.testing.assert_allclose(var0.numpy(), expected_var, rtol=1e-5)
+    np.testing.assert_allclose(mean0, expected_mean, rtol=1e-5)
+    np.testing.assert_allclose(var0, expected_var, rtol=1e-5)
