@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from omnipq.config import JobConfig, SemiConfig, TrainConfig
+from omnipq.config import JobConfig, ModelConfig, SemiConfig, TrainConfig
 from omnipq.data.synth import generate_room
 from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
 from omnipq.training.data import StepInputStream
@@ -28,13 +28,29 @@ from omnipq.training.step import train_step
 METHODS = ("supervised", "qmt", "gmf", "qmt_gmf")
 
 
-def measure(method: str, scans, num_points: int, batch_size: int, num_steps: int) -> dict:
+def _wait(device: torch.device) -> None:
+    """CUDA runs asynchronously: a timer must wait for the queued kernels."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def measure(
+    method: str,
+    scans,
+    num_points: int,
+    batch_size: int,
+    num_steps: int,
+    device: str = "cpu",
+    model: ModelConfig | None = None,
+) -> dict:
+    """Median data-prep and train-step seconds of ``method`` on ``device`` (default: small)."""
     config = JobConfig(
         semi=SemiConfig(method=method), train=TrainConfig(num_steps=1000, batch_size=batch_size)
     )
-    config = replace(config, model=replace(config.model, num_points=num_points))
+    config = replace(config, model=replace(model or config.model, num_points=num_points))
+    device = torch.device(device)
     torch.manual_seed(0)
-    state = build_train_state(config, "cpu")
+    state = build_train_state(config, device)
     teacher = method != "supervised"
     labelled = [s for s in scans if s.walls is not None]
     unlabelled = [s.with_(walls=None) for s in scans[len(scans) // 2 :]]
@@ -55,6 +71,7 @@ def measure(method: str, scans, num_points: int, batch_size: int, num_steps: int
         inputs = stream.batch_at(step)
         t1 = time.perf_counter()
         train_step(state, inputs, config, refiner, bank, step_generator(0, step))
+        _wait(device)
         t2 = time.perf_counter()
         if step:
             data_s.append(t1 - t0)

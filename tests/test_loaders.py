@@ -8,6 +8,8 @@ import json
 import math
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -396,3 +398,20 @@ def test_convert_arkit_and_pointcloud(shared_data, tmp_path):
     (src / "broken.txt").write_text("1 2\n")
     assert run_convert(_args(format="pointcloud", input=str(src), out=str(out2))) == 0
     assert len(list(out2.glob("*.npz"))) == 4  # 3 ply + 1 npy; broken.txt skipped
+
+
+def test_training_imports_without_open3d_and_its_use_names_the_missing_package():
+    # A GPU machine with torch alone runs the model and the train step; reading files and
+    # normals need open3d and say so. `sys.modules["open3d"] = None` makes it unimportable.
+    code = (
+        "import sys; sys.modules['open3d'] = None\n"
+        "import omnipq.training.step, omnipq.training.data, omnipq.training.local\n"
+        "import numpy as np\n"
+        "from omnipq.data.pointcloud import estimate_normals\n"
+        "try:\n"
+        "    estimate_normals(np.zeros((4, 3)))\n"
+        "except ImportError as error:\n"
+        "    print(error)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "omnipq needs open3d" in out.stdout and "pip install" in out.stdout

@@ -11,13 +11,29 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 
 from omnipq.data.scan import Scan, ScanError, validate_scan
 
 OPEN3D_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts")
 ARRAY_SUFFIXES = (".npy", ".txt", ".csv")
 POINT_CLOUD_SUFFIXES = OPEN3D_SUFFIXES + ARRAY_SUFFIXES
+
+
+def open3d():
+    """The open3d module, imported on first use.
+
+    Reading point cloud files, normals and the data-side farthest-point sampling need it;
+    the model, the losses and the train step do not, so a GPU machine with torch alone can
+    run them on scans already at the model's size.
+    """
+    try:
+        import open3d as o3d
+    except ImportError as error:
+        raise ImportError(
+            "omnipq needs open3d to read point cloud files, estimate normals and subsample "
+            "scans: pip install 'open3d>=0.18' (it needs the system library libusb-1.0-0)"
+        ) from error
+    return o3d
 
 
 def _read_array(path: Path) -> np.ndarray:
@@ -54,7 +70,7 @@ def load_point_cloud(
         raise ScanError(source, "no such file")
     colors = normals = None
     if suffix in OPEN3D_SUFFIXES:
-        cloud = o3d.io.read_point_cloud(source)
+        cloud = open3d().io.read_point_cloud(source)
         if not cloud.has_points():
             raise ScanError(source, "open3d read no points (empty or unreadable file)")
         points = np.asarray(cloud.points, dtype=np.float32)
@@ -83,6 +99,7 @@ def load_point_cloud(
 
 def write_point_cloud(scan: Scan, path: str | Path) -> None:
     """Write a scan's points (and colours / normals) with open3d, e.g. as ``.ply``."""
+    o3d = open3d()
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan.points.astype(np.float64)))
     if scan.colors is not None:
         cloud.colors = o3d.utility.Vector3dVector(scan.colors.astype(np.float64) / 255.0)
@@ -117,6 +134,7 @@ def estimate_normals(
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"estimate_normals: points have shape {points.shape}, expected (N, 3)")
+    o3d = open3d()
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     search = (
         o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=k)

@@ -8,9 +8,8 @@ rotate / scale part lives in :mod:`omnipq.geometry.transforms` (:func:`transform
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
 
-from omnipq.data.pointcloud import estimate_normals
+from omnipq.data.pointcloud import estimate_normals, open3d
 from omnipq.data.scan import Scan
 from omnipq.geometry.transforms import SceneTransform
 
@@ -42,6 +41,7 @@ def farthest_point_indices(
         extra = np.random.default_rng(seed).integers(n, size=k - n)
         return np.concatenate([np.arange(n), extra]).astype(np.int64)
     start = fps_start_index(n, seed) if start_index is None else int(start_index)
+    o3d = open3d()
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     # open3d's C++ FPS takes a start index (0.18+) but returns points, not indices: carry
     # each point's index through as its colour (float64, exact for any N < 2**53).
