@@ -338,3 +338,18 @@ def test_datasets_are_regenerated_when_their_domain_statistics_change(
     assert regenerated.shape == walls.shape and not np.allclose(regenerated, walls)
     manifest = json.loads((Path(folders["arkit_val"]) / "synth.json").read_text())
     assert manifest["params"]["random_yaw"] is True and manifest["num_scans"] == 1
+
+
+@pytest.mark.parametrize(
+    "path", sorted((ROOT / "benchmarks/grids").glob("*.toml")), ids=lambda p: p.name
+)
+def test_every_committed_grid_loads_and_lists_its_cells(path):
+    spec = load_grid(path)
+    cells = grid_cells(spec)
+    assert cells, path
+    names = [c.name for c in cells]
+    assert len(names) == len(set(names)), f"{path}: a cell is listed twice"
+    if spec.pretrain_steps > 0:  # every continuation comes after the pretraining it starts from
+        for cell in cells:
+            if cell.setting != "pretrain":
+                assert names.index(cell.pretrain.name) < names.index(cell.name)
