@@ -34,6 +34,32 @@ def _wait(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def step_config(
+    method: str, num_points: int, batch_size: int, model: ModelConfig | None = None
+) -> JobConfig:
+    """The job of one measured ``method`` (default model: the small preset)."""
+    config = JobConfig(
+        semi=SemiConfig(method=method), train=TrainConfig(num_steps=1000, batch_size=batch_size)
+    )
+    return replace(config, model=replace(model or config.model, num_points=num_points))
+
+
+def step_stream(scans, config: JobConfig) -> StepInputStream:
+    """The labelled scans, and for the semi methods the last half unlabelled as well."""
+    teacher = config.semi.method != "supervised"
+    batch_size = config.train.batch_size
+    return StepInputStream(
+        [s for s in scans if s.walls is not None],
+        [s.with_(walls=None) for s in scans[len(scans) // 2 :]],
+        num_points=config.model.num_points,
+        batch_size=batch_size,
+        num_unlabelled=batch_size if teacher else 0,
+        with_teacher_view=teacher,
+        seed=0,
+        prefetch=False,
+    )
+
+
 def measure(
     method: str,
     scans,
@@ -44,26 +70,12 @@ def measure(
     model: ModelConfig | None = None,
 ) -> dict:
     """Median data-prep and train-step seconds of ``method`` on ``device`` (default: small)."""
-    config = JobConfig(
-        semi=SemiConfig(method=method), train=TrainConfig(num_steps=1000, batch_size=batch_size)
-    )
-    config = replace(config, model=replace(model or config.model, num_points=num_points))
+    config = step_config(method, num_points, batch_size, model)
     device = torch.device(device)
     torch.manual_seed(0)
     state = build_train_state(config, device)
     teacher = method != "supervised"
-    labelled = [s for s in scans if s.walls is not None]
-    unlabelled = [s.with_(walls=None) for s in scans[len(scans) // 2 :]]
-    stream = StepInputStream(
-        labelled,
-        unlabelled,
-        num_points=num_points,
-        batch_size=batch_size,
-        num_unlabelled=batch_size if teacher else 0,
-        with_teacher_view=teacher,
-        seed=0,
-        prefetch=False,
-    )
+    stream = step_stream(scans, config)
     refiner, bank = InProcessRefiner(config.semi), PseudoLabelBank()
     data_s, step_s = [], []
     for step in range(num_steps + 1):  # the first step is warm-up, not timed

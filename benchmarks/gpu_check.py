@@ -38,15 +38,14 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from bench_train_step import METHODS, measure
+from bench_train_step import METHODS, measure, step_config, step_stream
 from torch.nn.parallel import DistributedDataParallel
 
-from omnipq.config import JobConfig, SemiConfig, TrainConfig, model_preset
+from omnipq.config import JobConfig, model_preset
 from omnipq.data.scan import Scan
 from omnipq.data.synth import generate_room
 from omnipq.distributed.sync import module_digest, synchronize_teacher_buffers
 from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
-from omnipq.training.data import StepInputStream
 from omnipq.training.state import build_train_state, step_generator
 from omnipq.training.step import train_step
 
@@ -71,28 +70,6 @@ def rooms(count: int, num_points: int, seed: int = 0) -> list[Scan]:
     return scans
 
 
-def _config(method: str, num_points: int, batch_size: int, preset: str = "small") -> JobConfig:
-    config = JobConfig(
-        semi=SemiConfig(method=method), train=TrainConfig(num_steps=1000, batch_size=batch_size)
-    )
-    model = replace(config.model, **model_preset(preset))
-    return replace(config, model=replace(model, num_points=num_points))
-
-
-def _stream(scans: list[Scan], config: JobConfig) -> StepInputStream:
-    batch = config.train.batch_size
-    return StepInputStream(
-        [s for s in scans if s.walls is not None],
-        [s.with_(walls=None) for s in scans[len(scans) // 2 :]],
-        num_points=config.model.num_points,
-        batch_size=batch,
-        num_unlabelled=batch,
-        with_teacher_view=True,
-        seed=0,
-        prefetch=False,
-    )
-
-
 def _one_step(device: torch.device, scans: list[Scan], config: JobConfig):
     """(step metrics, student state dict, teacher state dict) after one step on ``device``."""
     torch.manual_seed(0)  # the same initial weights on every device (built on the CPU)
@@ -103,7 +80,7 @@ def _one_step(device: torch.device, scans: list[Scan], config: JobConfig):
     # Parameter objects, so its references stay valid.
     metrics = train_step(
         state,
-        _stream(scans, config).batch_at(0),
+        step_stream(scans, config).batch_at(0),
         config,
         InProcessRefiner(config.semi),
         PseudoLabelBank(),
@@ -114,7 +91,7 @@ def _one_step(device: torch.device, scans: list[Scan], config: JobConfig):
 
 def parity(device: torch.device, scans: list[Scan], num_points: int) -> dict:
     """Largest |CPU - device| of each loss term and of the weights after one QMT + GMF step."""
-    config = _config("qmt_gmf", num_points, batch_size=2)
+    config = step_config("qmt_gmf", num_points, batch_size=2)
     # Dropout draws from the device's own generator (CUDA's stream is not the CPU's): off.
     config = replace(config, model=replace(config.model, dropout=0.0))
     tf32 = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
@@ -149,13 +126,13 @@ def ddp(device: torch.device, scans: list[Scan], num_points: int, num_steps: int
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()))
     dist.init_process_group(backend, rank=0, world_size=1)
     try:
-        config = _config("qmt_gmf", num_points, batch_size=2)
+        config = step_config("qmt_gmf", num_points, batch_size=2)
         torch.manual_seed(0)
         state = build_train_state(config, device)
         ids = [device.index or 0] if device.type == "cuda" else None
         state.student = DistributedDataParallel(state.student, device_ids=ids)
         stream, refiner, bank = (
-            _stream(scans, config),
+            step_stream(scans, config),
             InProcessRefiner(config.semi),
             PseudoLabelBank(),
         )

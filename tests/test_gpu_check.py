@@ -4,7 +4,6 @@ no GPU is at hand; on the CPU its parity check is a determinism check."""
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
@@ -30,4 +29,3 @@ def test_gpu_check_runs_on_the_cpu_and_two_identical_runs_agree_bit_for_bit(tmp_
     assert all(r["step_s"] > 0 for r in report["speed"])
     assert json.loads((tmp_path / "gpu.json").read_text())["ddp"] == report["ddp"]
     assert "## Parity" in (tmp_path / "gpu.md").read_text()
-    sys.modules.pop("gpu_check", None)
