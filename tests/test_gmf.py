@@ -15,6 +15,7 @@ from omnipq.evaluation.metric import corner_distance_matrix
 from omnipq.semi.gmf import (
     GammaMixtureFit,
     extent_quads_from_points,
+    filter_quad_points,
     fit_gamma_mixture,
     fixed_epsilon_keep_mask,
     hybrid_point_quad_metric,
@@ -361,6 +362,17 @@ def test_candidate_cap_and_fixed_mask():
     assert result.num_kept.item() <= 1000
     perpendicular = torch.tensor([[0.1, 0.2, 0.3]])
     assert fixed_epsilon_keep_mask(perpendicular, 0.2).tolist() == [[True, True, False]]
+    # The fixed filter ignores the cap: it keeps every point within epsilon of the plane.
+    fixed = filter_quad_points(
+        torch.tensor(points[None]),
+        torch.tensor(normals[None]),
+        None,
+        torch.tensor(TRUE_WALL[None]),
+        SemiConfig(gmf_filter="fixed", gmf_num_candidates=1000),
+    )
+    distance = np.abs((points - TRUE_WALL[:3]) @ TRUE_WALL[3:6])  # float64 numpy
+    assert fixed.keep.shape == (1, len(points))
+    assert int(fixed.keep.sum()) == int((distance <= 0.2).sum()) > 1000
 
 
 def test_pseudo_label_refit_steps_with_reach_grow_a_short_teacher_quad():
@@ -413,6 +425,7 @@ def test_refiner_protocol_and_bank():
     assert good.quad is not None and good.quad.shape == (8,) and good.num_kept >= 300
     assert np.linalg.norm(good.quad[:3] - TRUE_WALL[:3]) < np.linalg.norm(quad[:3] - TRUE_WALL[:3])
     assert bad.quad is None and good.seconds > 0
+    assert all(np.array_equal(r.teacher_quad, quad) for r in results)  # y_T travels with y_TR
     # The same pure function the actors call gives the same answer with the same seed.
     again = refine_request(requests[0], config, torch.Generator().manual_seed(0))
     np.testing.assert_array_equal(again.quad, good.quad)
@@ -421,9 +434,9 @@ def test_refiner_protocol_and_bank():
     bank = PseudoLabelBank()
     assert bank.update(results) == 1
     assert bank.lookup("scan_b") is None
-    newer = RefinedQuad("scan_a", 20, good.quad + 1, 400, 0.1)
-    older = RefinedQuad("scan_a", 5, good.quad - 1, 400, 0.1)
-    failed = RefinedQuad("scan_a", 30, None, 3, 0.1)
+    newer = RefinedQuad("scan_a", 20, good.quad + 1, 400, 0.1, quad)
+    older = RefinedQuad("scan_a", 5, good.quad - 1, 400, 0.1, quad)
+    failed = RefinedQuad("scan_a", 30, None, 3, 0.1, quad)
     bank.update([newer, older, failed])
     assert bank.lookup("scan_a") is newer
     assert bank.lookup("scan_a", min_teacher_step=25) is None

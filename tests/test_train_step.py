@@ -217,6 +217,40 @@ def test_consistency_is_zero_for_identical_teacher_and_view(plain):
     assert metrics.qmt > 1e-3
 
 
+def test_consistency_maps_the_teacher_by_the_students_transform():
+    # Sec. III-A: the student sees T(x), the teacher's prediction on x is moved by the same T
+    # (not by its inverse). Recompute the step's L_QMT from its parts and compare.
+    import copy
+
+    from omnipq.geometry.transforms import apply_to_batch, apply_to_prediction, sample_transform
+    from omnipq.semi.qmt import consistency_loss
+
+    torch.manual_seed(3)
+    config = tiny_config("qmt", dropout=0.0)
+    assert config.data.augment.flip and config.data.augment.rotate
+    state = build_train_state(config, "cpu")
+    before = copy.deepcopy(state)
+    inputs = stream_for(config, *rooms()).batch_at(0)
+    rng = step_generator(0, 0)
+    metrics = train_step(state, inputs, config, None, None, copy.deepcopy(rng))
+
+    view = inputs.student_view
+    transforms = [sample_transform(rng, config.data.augment) for _ in range(view.size)]
+    assert any(abs(t.angle) > 0.1 for t in transforms)
+    student = before.student(apply_to_batch(transforms, view).points).final
+    before.teacher.eval()
+    with torch.no_grad():
+        teacher = before.teacher(inputs.teacher_view.points).final
+    everything = torch.ones(view.size, dtype=torch.bool)
+
+    def loss(ts) -> float:
+        mapped = apply_to_prediction(ts, teacher)
+        return float(consistency_loss(student, mapped, sample_mask=everything).total.detach())
+
+    assert metrics.qmt == pytest.approx(loss(transforms), rel=1e-4)
+    assert metrics.qmt != pytest.approx(loss([t.inverse() for t in transforms]), rel=1e-2)
+
+
 def test_pseudo_label_loss_matches_a_float64_reference():
     from omnipq.geometry.transforms import SceneTransform
     from omnipq.model.output import QuadPrediction
@@ -232,22 +266,82 @@ def test_pseudo_label_loss_matches_a_float64_reference():
         torch.zeros(2, num_quads, 2),
         *(torch.tensor(a, dtype=torch.float32) for a in (center, normal, size)),
     )
-    refined = np.array([0.3, -0.2, 1.0, 0.0, 1.0, 0.0, 2.0, 2.5], np.float32)
+    # Stored in the scan's own frame; this step's T flips, rotates and scales it.
+    transform = SceneTransform(flip_x=True, flip_y=False, angle=0.7, scale=1.2)
+    teacher = np.array([0.3, -0.2, 1.0, 0.0, 1.0, 0.0, 2.0, 2.5], np.float32)
+    refined = np.array([-0.6, 0.5, 1.1, 0.6, 0.8, 0.0, 2.4, 2.2], np.float32)
     bank = PseudoLabelBank()
-    bank.update([RefinedQuad("a", 0, refined, 100, 0.0), RefinedQuad("b", 0, refined, 100, 0.0)])
-    identity = SceneTransform(flip_x=False, flip_y=False, angle=0.0, scale=1.0)
+    bank.update(
+        [
+            RefinedQuad("a", 3, refined, 100, 0.0, teacher),
+            RefinedQuad("b", 3, refined, 100, 0.0, teacher),
+        ]
+    )
     # scene 1 ("b") is masked out (labelled): only scene 0 counts
-    loss, count = pseudo_label_loss(student, ("a", "b"), [identity, identity], bank, [True, False])
+    loss, count = pseudo_label_loss(
+        student, ("a", "b"), [transform, transform], bank, [True, False]
+    )
     assert count == 1
-    j = np.argmin(np.linalg.norm(center[0] - refined[:3], axis=-1))  # Eq. (2)
-    expected = (
-        np.linalg.norm(center[0, j] - refined[:3])
-        + abs(1 - normal[0, j] @ refined[3:6])
-        + np.sum((size[0, j] - refined[6:8]) ** 2)
-    )  # Eq. (1)
-    assert float(loss) == pytest.approx(expected, rel=1e-5)
-    empty, none = pseudo_label_loss(student, ("x", "y"), [identity, identity], bank, [True, True])
+    moved_teacher, moved_refined = transform.apply_quads(np.stack([teacher, refined]).astype(float))
+    # Eq. (10) with Eq. (2): the student quad nearest to the teacher quad y_T, not to y_TR
+    j = np.argmin(np.linalg.norm(center[0] - moved_teacher[:3], axis=-1))
+    k = np.argmin(np.linalg.norm(center[0] - moved_refined[:3], axis=-1))
+    assert j != k  # the data tell the two matchings apart
+
+    def distance(i: int) -> float:  # Eq. (1)
+        return (
+            np.linalg.norm(center[0, i] - moved_refined[:3])
+            + abs(1 - normal[0, i] @ moved_refined[3:6])
+            + np.sum((size[0, i] - moved_refined[6:8]) ** 2)
+        )
+
+    assert float(loss) == pytest.approx(distance(j), rel=1e-5)
+    assert float(loss) != pytest.approx(distance(k), rel=1e-3)
+    empty, none = pseudo_label_loss(student, ("x", "y"), [transform, transform], bank, [True, True])
     assert none == 0 and float(empty) == 0.0
+    # A label from an older teacher than min_teacher_step is not used.
+    _, stale = pseudo_label_loss(
+        student, ("a", "b"), [transform, transform], bank, [True, True], min_teacher_step=4
+    )
+    assert stale == 0
+
+
+class _FailingRefiner(InProcessRefiner):
+    """Every refit comes back invalid (as with too few kept points)."""
+
+    def submit(self, requests):
+        super().submit(requests)
+        self._done = [replace(r, quad=None) for r in self._done]
+
+
+@pytest.mark.slow
+def test_synchronous_gmf_gives_no_pseudo_label_when_this_steps_refit_fails():
+    config = tiny_config("gmf")
+    state = build_train_state(config, "cpu")
+    inputs = stream_for(config, *rooms()).batch_at(0)
+    unlabelled = [
+        sid
+        for sid, lab in zip(
+            inputs.student_view.scan_ids, inputs.student_view.labelled.tolist(), strict=True
+        )
+        if not lab
+    ]
+    assert unlabelled
+    old = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 2.0], np.float32)
+    bank = PseudoLabelBank()
+    bank.update([RefinedQuad(sid, -1, old, 100, 0.0, old) for sid in unlabelled])
+    metrics = train_step(
+        state, inputs, config, _FailingRefiner(config.semi), bank, step_generator(0, 0)
+    )
+    assert metrics.pseudo_labels_requested > 0 and metrics.pseudo_labels_accepted == 0
+    assert metrics.gmf == 0.0  # the older label in the bank is not used
+    # the asynchronous mode does use it (a refit from an earlier teacher step)
+    async_config = replace(config, semi=replace(config.semi, gmf_async=True))
+    state = build_train_state(async_config, "cpu")
+    metrics = train_step(
+        state, inputs, async_config, _FailingRefiner(config.semi), bank, step_generator(0, 0)
+    )
+    assert metrics.gmf > 0.0
 
 
 def test_gmf_without_normals_is_a_clear_error():

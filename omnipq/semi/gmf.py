@@ -95,7 +95,8 @@ class KeptPoints(NamedTuple):
     """The filter's verdict on each quad's candidate points.
 
     Fields:
-        points: (M, K, 3) the candidates (the K nearest points by the hybrid metric).
+        points: (M, K, 3) the candidates (mixture: the K nearest points by the hybrid
+            metric; fixed: every point).
         normals: (M, K, 3) their normals, turned into the quad normal's hemisphere.
         keep: (M, K) bool, the points the filter assigns to the quad.
         threshold: (M,) the metric threshold used (see :class:`Refinement`).
@@ -606,8 +607,8 @@ def filter_quad_points(
         normals: (M, N, 3) unit point normals.
         point_mask: (M, N) bool real points (False = padding); None = all.
         quads: (M, 8) quads ``[c, n, w, h]``.
-        config: ``gmf_num_candidates`` (the nearest points by the hybrid metric that enter the
-            fit), ``gmf_filter`` (mixture | fixed), ``gmf_epsilon``.
+        config: ``gmf_filter`` (mixture | fixed), ``gmf_num_candidates`` (the nearest points
+            by the hybrid metric that enter the mixture fit), ``gmf_epsilon``.
     """
     if point_mask is None:
         point_mask = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
@@ -619,16 +620,18 @@ def filter_quad_points(
     sign = torch.where((normals * quad_normal).sum(-1, keepdim=True) < 0, -1.0, 1.0)
     normals = normals * sign.to(normals.dtype)
     metric = hybrid_point_quad_metric(points, normals, quads.to(points.dtype))
-    metric, points, normals, point_mask = _nearest_candidates(
-        metric, points, normals, point_mask, config.gmf_num_candidates
-    )
     match config.gmf_filter:
         case "mixture":
+            metric, points, normals, point_mask = _nearest_candidates(
+                metric, points, normals, point_mask, config.gmf_num_candidates
+            )
             fit = fit_gamma_mixture(metric.total, point_mask)
             threshold = mixture_threshold(fit)
             keep = mixture_keep_mask(fit, metric.total, point_mask, threshold)
             fit_ok = fit.valid
         case "fixed":
+            # Table 5's baseline sees every point: the nearest-candidate cut ranks by the
+            # hybrid metric, which would hand the normal and extent terms to this filter.
             keep = fixed_epsilon_keep_mask(metric.perpendicular, config.gmf_epsilon, point_mask)
             threshold = torch.full(
                 (quads.shape[0],), config.gmf_epsilon, dtype=torch.float64, device=quads.device

@@ -47,10 +47,13 @@ class RefinedQuad:
 
     Fields:
         scan_id, teacher_step: copied from the request.
-        quad: (8,) float32 refined quad, or None when the refinement was not valid (too few
-            kept points or a degenerate mixture fit): no pseudo-label for this request.
+        quad: (8,) float32 refined quad y_TR in the scan's own frame, or None when the
+            refinement was not valid (too few kept points or a degenerate mixture fit): no
+            pseudo-label for this request.
         num_kept: points the filter kept.
         seconds: wall time of the refinement.
+        teacher_quad: (8,) float32 the request's teacher quad y_T, same frame: Eq. (10)
+            matches the student to it, not to y_TR.
     """
 
     scan_id: str
@@ -58,6 +61,7 @@ class RefinedQuad:
     quad: np.ndarray | None
     num_kept: int
     seconds: float
+    teacher_quad: np.ndarray
 
 
 def refine_request(
@@ -80,6 +84,7 @@ def refine_request(
         quad=refinement.quads[0].numpy().astype(np.float32) if valid else None,
         num_kept=int(refinement.num_kept[0]),
         seconds=time.perf_counter() - start,
+        teacher_quad=np.asarray(request.quad, dtype=np.float32),
     )
 
 

@@ -8,9 +8,11 @@ Design choices (see the paper, Sec. III):
   final head is its prediction, and the intermediate student heads are already
   deep-supervised on labelled scans; it covers every scan of the batch
   (labelled and unlabelled), as in Mean Teacher.
-- L_GMF = d(P(y_T), y_TR) (Eq. 5). The refined quad is matched to the nearest
-  student final-head quad by centre (Eq. 2); in asynchronous mode the refit may
-  come from an older teacher, so the refined quad's own centre is matched.
+- L_GMF = d(P(y_T), y_TR) (Eq. 10): the student final-head quad nearest to the
+  teacher quad y_T by centre (Eq. 2) is pulled to its refit y_TR. Both are kept in
+  the scan's own frame and moved by this step's T, so in asynchronous mode a
+  refit from an older teacher step maps the same way. Synchronous mode uses this
+  step's refits only: an invalid one gives no pseudo-label.
 """
 
 from __future__ import annotations
@@ -121,47 +123,47 @@ def collect_refits(
     return results, len(waiting)
 
 
-def _bank_quad(bank: PseudoLabelBank, scan_id: str) -> np.ndarray | None:
-    entry = bank.lookup(scan_id)
-    if entry is None:
-        return None
-    quad = getattr(entry, "quad", entry)
-    return None if quad is None else np.asarray(quad, np.float32)
-
-
 def pseudo_label_loss(
     student: QuadPrediction,
     scan_ids: tuple[str, ...],
     transforms: list[SceneTransform],
     bank: PseudoLabelBank,
     scene_mask: list[bool],
+    min_teacher_step: int | None = None,
 ) -> tuple[torch.Tensor, int]:
-    """Eq. (5) averaged over the masked scenes that have a refined quad in the bank.
+    """Eq. (10), d(P(y_T), y_TR), averaged over the masked scenes that have a label in the bank.
+
+    P(y_T) is the student quad nearest (Eq. 2) to the teacher quad y_T that the label was
+    refined from, as in the paper; matching to y_TR instead could pick another student quad
+    whenever the refit moves the centre.
 
     Args:
         student: (B, Q) final-head predictions in this step's frame.
         scan_ids, transforms, scene_mask: B each; the mask selects the unlabelled scenes.
+        min_teacher_step: labels from older teachers are ignored (synchronous mode passes
+            this step, so an invalid refit means no pseudo-label rather than an old one).
 
     Returns:
         (scalar loss, number of scenes that contributed).
     """
     terms = []
     for b, scan_id in enumerate(scan_ids):
-        quad = _bank_quad(bank, scan_id) if scene_mask[b] else None
-        if quad is None:
+        label = bank.lookup(scan_id, min_teacher_step) if scene_mask[b] else None
+        if label is None:
             continue
-        refined = torch.as_tensor(transforms[b].apply_quads(quad[None]), dtype=student.center.dtype)
-        refined = refined.to(student.center.device)  # (1, 8) in this step's frame
-        # Eq. (2): the student quad nearest to the pseudo label.
-        index = match_teacher_to_student(refined[None, :, 0:3], student.center[b : b + 1])[0, 0]
+        # Both quads are stored in the scan's own frame; move them into this step's.
+        pair = transforms[b].apply_quads(np.stack([label.teacher_quad, label.quad]))
+        pair = torch.as_tensor(pair, dtype=student.center.dtype, device=student.center.device)
+        teacher, refined = pair[0], pair[1]  # (8,) each
+        index = match_teacher_to_student(teacher[None, None, 0:3], student.center[b : b + 1])[0, 0]
         terms.append(
             quad_distance(
                 student.center[b, index],
                 student.normal[b, index],
                 student.size[b, index],
-                refined[0, 0:3],
-                refined[0, 3:6],
-                refined[0, 6:8],
+                refined[0:3],
+                refined[3:6],
+                refined[6:8],
             ).reshape(())
         )
     if not terms:
@@ -177,7 +179,7 @@ def train_step(
     bank: PseudoLabelBank | None,
     rng: np.random.Generator,
 ) -> StepMetrics:
-    """One optimizer step: L = L_sup + lambda_QMT L_QMT + lambda_GMF L_GMF (Eq. 6), then EMA.
+    """One optimizer step: L = L_sup + lambda_QMT L_QMT + lambda_GMF L_GMF (Eq. 11), then EMA.
 
     Args:
         inputs: the student view (B scans, labelled first or mixed) and, for the semi
@@ -239,7 +241,12 @@ def train_step(
             accepted = sum(r.quad is not None for r in results)
             unlabelled = [not lab for lab in student_view.labelled.tolist()]
             gmf, _ = pseudo_label_loss(
-                output.final, student_view.scan_ids, transforms, bank, unlabelled
+                output.final,
+                student_view.scan_ids,
+                transforms,
+                bank,
+                unlabelled,
+                min_teacher_step=None if semi.gmf_async else state.step,
             )
             total = total + semi.gmf_weight * gmf
             gmf_value = float(gmf.detach())
