@@ -110,7 +110,7 @@ def _count_worker(loop_config: dict) -> None:
     count, warm_start, warm_count = 0, None, 0
     while True:
         student, _ = shard.next()
-        if shard.epoch > 0:  # the next pass began: the streamed one (all its epochs) is complete
+        if shard.passes > 0:  # the next pass began: the streamed one (all its epochs) is complete
             break
         count += student.size
         if warm_start is None and count >= loop_config["warmup_scans"]:

@@ -15,6 +15,7 @@ from omnipq.config import DataConfig, RayConfig  # noqa: E402
 from omnipq.data.scan import Scan  # noqa: E402
 from omnipq.data.store import write_scan  # noqa: E402
 from omnipq.distributed.data import (  # noqa: E402
+    data_start,
     epoch_order,
     labelled_split,
     passes_for_run,
@@ -63,6 +64,14 @@ def test_passes_for_run_covers_the_run():
     assert passes_for_run(30, 8, 100) == 28
     assert passes_for_run(30, 8, 100, cap=10) == 10
     assert passes_for_run(0, 8, 100) == 1 and passes_for_run(1000, 4, 1) == 2
+
+
+def test_data_start_is_the_scans_the_group_consumed():
+    # 2 ranks x batch 4 = 8 scans a step over a 30-file pool held for 28 epochs.
+    assert data_start(0, 8, 30, 28) == 0
+    assert data_start(6, 8, 30, 28) == 48
+    assert data_start(200, 8, 30, 28) == 1600 % 840  # past the capped passes: wraps
+    assert data_start(5, 8, 0, 1) == 0
 
 
 def test_prepare_block_keeps_the_good_rows_of_a_block_in_order(tmp_path):
@@ -159,6 +168,22 @@ def test_pool_bigger_than_object_store_streams(big_pool):
         seen = [str(s) for b in two_epochs.iter_batches(batch_size=4) for s in b["scan_id"]]
         good = [Path(p).stem for p in pools.labelled[:8] if "bad" not in p]
         assert sorted(seen) == sorted(good * 2)
+        # A resumed run's dataset: the same seeded order without the files already read.
+        resumed = scan_dataset(
+            pools.labelled[:8],
+            None,
+            num_points=128,
+            base_seed=0,
+            drop_walls=False,
+            need_normals=False,
+            ray_config=RayConfig(cpus_per_data_task=0.5, scans_per_block=3),
+            ledger=ledger,
+            num_passes=2,
+            start=5,
+        )
+        rest = [Path(p).stem for p in epoch_order(pools.labelled[:8], 2, 0)[5:] if "bad" not in p]
+        seen = [str(s) for b in resumed.iter_batches(batch_size=4) for s in b["scan_id"]]
+        assert sorted(seen) == sorted(rest) and len(rest) < len(good * 2)
         summary = ray.get(ledger.summary.remote())
         assert sorted(Path(p).name for p, _ in summary.bad_files) == [
             "bad_empty.npz",

@@ -70,7 +70,11 @@ def test_pool_refines_like_the_closed_form_wall(ray_cluster):
     requests = [wall_request(f"scan{i}", 7, seed=i) for i in range(4)]
     assert pool.submit(requests) == 4
     results = drain(pool, 4)
+    latencies = pool.take_latencies()
     pool.close()
+    # Each refit's submit-to-result time is handed to the metrics once.
+    assert len(latencies) == 4 and all(t > 0 for t in latencies) and pool.take_latencies() == []
+    assert sum(latencies) == pytest.approx(pool.stats.latency_sum_s)
     assert sorted((r.scan_id, r.teacher_step) for r in results) == [
         (f"scan{i}", 7) for i in range(4)
     ]
@@ -120,5 +124,6 @@ def test_killed_actor_work_is_retried_on_another(ray_cluster):
     stats = pool.stats
     pool.close()
     assert sorted(r.scan_id for r in results) == [f"k{i}" for i in range(4)]
-    assert stats.actor_deaths >= 1 and stats.retried >= 1
+    # One actor died: one replacement, however many of its requests fail (and in which poll).
+    assert stats.actor_deaths == 1 and stats.retried >= 1
     assert all(r.quad is not None and abs(r.quad[0] - WALL_X) < 0.05 for r in results)

@@ -57,7 +57,7 @@ def test_prometheus_sink_serves_what_it_observed():
     try:
         sink.observe_step(METRICS, 0.3, 0.2)
         sink.observe_step(METRICS, 0.3, 0.2)
-        sink.observe_gmf(queue_depth=5, latency_seconds=0.4)
+        sink.observe_gmf(queue_depth=5, latencies_seconds=[0.4])
         sink.observe_checkpoint(1.25)
         text = (
             urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()

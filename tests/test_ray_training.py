@@ -112,6 +112,8 @@ def test_two_node_fit_teacher_identical_and_resume(two_nodes, workdir):
     assert r["restored_teacher_digest"] == history[-1]["teacher_digest"]
     assert r["restored_student_digest"] == history[-1]["student_digest"]
     assert resumed.ledger.steps_redone == 0
+    # ... and its datasets read on from step 6's place in the seeded order.
+    assert {step for _, step in resumed.ledger.data_starts} == {6}
 
 
 def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
@@ -147,4 +149,9 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
     assert restored in (3, 6) and restored <= step_at_kill
     assert summary.ledger.steps_redone >= step_at_kill - restored >= 0
     assert summary.metrics["restored_from_step"] == restored
+    # The restarted group's datasets start at the restored step's data position.
+    starts = summary.ledger.data_starts
+    assert [step for _, step in starts] == [0] * (len(starts) // 2) + [restored] * (
+        len(starts) // 2
+    )
     assert summary.metrics["teacher_identical"]

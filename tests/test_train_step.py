@@ -310,8 +310,9 @@ class _FailingRefiner(InProcessRefiner):
     """Every refit comes back invalid (as with too few kept points)."""
 
     def submit(self, requests):
-        super().submit(requests)
+        taken = super().submit(requests)
         self._done = [replace(r, quad=None) for r in self._done]
+        return taken
 
 
 @pytest.mark.slow

@@ -242,21 +242,25 @@ def scan_dataset(
     ray_config: RayConfig,
     ledger=None,
     num_passes: int = 1,
+    start: int = 0,
 ) -> ray.data.Dataset:
     """A lazy, streamed dataset of preprocessed rows (see the module docstring).
 
     ``num_passes`` > 1: one pass of the dataset visits every file that many times, each
     epoch in its own seeded order (:func:`epoch_order`). ``num_passes`` = 1: the files are
     shuffled per pass at the file level (one file per block), without a global shuffle.
+    ``start`` > 0: the seeded order without its first ``start`` files (a resumed run's
+    data position, :func:`data_start`).
     """
     reader_kwargs = {"filesystem": filesystem} if filesystem is not None else {}
-    files = list(paths) if num_passes <= 1 else epoch_order(paths, num_passes, base_seed)
+    seeded = num_passes > 1 or start > 0
+    files = epoch_order(paths, num_passes, base_seed)[start:] if seeded else list(paths)
     ds = ray.data.read_binary_files(
         files,
         include_paths=True,
         # A new file order on every pass, without the all-to-all barrier of
         # randomize_block_order (which waits for every read before the first row).
-        shuffle="files" if num_passes <= 1 else None,
+        shuffle=None if seeded else "files",
         override_num_blocks=max(1, -(-len(files) // max(1, ray_config.scans_per_block))),
         num_cpus=ray_config.cpus_per_data_task,
         **reader_kwargs,
@@ -278,41 +282,60 @@ def scan_dataset(
     )
 
 
-def build_datasets(config: JobConfig, ledger=None) -> tuple[dict[str, ray.data.Dataset], ScanPools]:
-    """``{"labelled": ds, "unlabelled": ds}`` (the second only for semi-supervised runs).
+def data_start(step: int, scans_per_step: int, pool_size: int, num_passes: int) -> int:
+    """Files of the seeded order the worker group consumed in ``step`` steps
+    (``scans_per_step`` summed over the ranks): where a run resumed at ``step`` reads on.
 
-    Each dataset holds as many epochs as the run consumes (:func:`passes_for_run`).
+    Past the end of the order (a run longer than the capped passes) the position wraps.
     """
-    pools = resolve_pools(config.data, config.semi.method)
-    common = dict(
-        filesystem=pools.filesystem,
+    total = pool_size * num_passes
+    return 0 if total <= 0 else (step * scans_per_step) % total
+
+
+def pool_dataset(
+    config: JobConfig, pools: ScanPools, name: str, ledger=None, start_step: int = 0
+) -> ray.data.Dataset:
+    """The ``labelled`` or ``unlabelled`` dataset of a run, positioned at ``start_step``.
+
+    It holds as many epochs as the whole run consumes (:func:`passes_for_run`), in the
+    same seeded order whatever the start, so a resumed run reads on where it stopped.
+    """
+    if name == LABELLED:
+        paths, per_rank, drop_walls, need_normals = (
+            pools.labelled,
+            config.train.batch_size,
+            False,
+            False,
+        )
+    elif name == UNLABELLED:
+        per_rank = config.semi.unlabelled_per_batch or config.train.batch_size
+        paths, drop_walls, need_normals = pools.unlabelled, True, uses_gmf(config.semi.method)
+    else:
+        raise ValueError(f"unknown dataset {name!r}: expected {LABELLED!r} or {UNLABELLED!r}")
+    per_step = config.ray.num_workers * per_rank
+    passes = passes_for_run(len(paths), per_step, config.train.num_steps)
+    return scan_dataset(
+        paths,
+        pools.filesystem,
         num_points=config.model.num_points,
         base_seed=config.train.seed,
+        drop_walls=drop_walls,
+        need_normals=need_normals,
         ray_config=config.ray,
         ledger=ledger,
+        num_passes=passes,
+        start=data_start(start_step, per_step, len(paths), passes),
     )
-    workers, steps = config.ray.num_workers, config.train.num_steps
-    datasets = {
-        LABELLED: scan_dataset(
-            pools.labelled,
-            drop_walls=False,
-            need_normals=False,
-            num_passes=passes_for_run(
-                len(pools.labelled), workers * config.train.batch_size, steps
-            ),
-            **common,
-        )
-    }
-    if pools.unlabelled:
-        per_step = config.semi.unlabelled_per_batch or config.train.batch_size
-        datasets[UNLABELLED] = scan_dataset(
-            pools.unlabelled,
-            drop_walls=True,
-            need_normals=uses_gmf(config.semi.method),
-            num_passes=passes_for_run(len(pools.unlabelled), workers * per_step, steps),
-            **common,
-        )
-    return datasets, pools
+
+
+def build_datasets(
+    config: JobConfig, ledger=None, start_step: int = 0
+) -> tuple[dict[str, ray.data.Dataset], ScanPools]:
+    """``{"labelled": ds, "unlabelled": ds}`` (the second only for semi-supervised runs),
+    positioned at ``start_step`` (:func:`pool_dataset`)."""
+    pools = resolve_pools(config.data, config.semi.method)
+    names = [LABELLED] + ([UNLABELLED] if pools.unlabelled else [])
+    return {n: pool_dataset(config, pools, n, ledger, start_step) for n in names}, pools
 
 
 # ---------------------------------------------------------------- rows -> StepInputs
@@ -398,10 +421,12 @@ def step_inputs_from_views(
 class CyclingShard:
     """Endless batches of one dataset shard: a new shuffled pass starts when one ends.
 
-    ``epoch`` counts completed passes (the data position saved in checkpoints); a pass
-    holds as many epochs of the pool as the run needs (:func:`build_datasets`).
-    All ranks get equal shards (``streaming_split(equal=True)``), so every rank
-    starts its next pass at the same step and the split's epochs stay in lockstep.
+    ``passes`` counts completed passes; a pass holds as many epochs of the pool as the run
+    needs (:func:`pool_dataset`). The data position is not kept here: a resumed worker
+    group gets datasets that start where its checkpoint's step left the seeded order
+    (``PositionedDataset`` in ``omnipq.distributed.trainer``). All ranks get equal shards
+    (``streaming_split(equal=True)``), so every rank starts its next pass at the same step
+    and the split's epochs stay in lockstep.
     """
 
     def __init__(self, shard, batch_size: int, labelled: bool, shuffle_buffer: int = 0):
@@ -409,8 +434,8 @@ class CyclingShard:
         self.batch_size = batch_size
         self.collate = ViewsCollate(labelled)
         self.shuffle_buffer = shuffle_buffer
-        self.epoch = 0
-        self.batches_in_epoch = 0
+        self.passes = 0
+        self.batches_in_pass = 0
         self._iterator = None
 
     def _start_pass(self):
@@ -433,13 +458,13 @@ class CyclingShard:
                 self._iterator = self._start_pass()
             try:
                 item = next(self._iterator)
-                self.batches_in_epoch += 1
+                self.batches_in_pass += 1
                 return item
             except StopIteration:
-                empty = self.batches_in_epoch == 0
+                empty = self.batches_in_pass == 0
                 self._iterator = None
-                self.epoch += 1
-                self.batches_in_epoch = 0
+                self.passes += 1
+                self.batches_in_pass = 0
                 if empty:
                     break
         raise RuntimeError(

@@ -83,6 +83,7 @@ class GmfPoolStats:
 class _InFlight:
     request: object
     actor_index: int
+    actor: object  # the handle it was sent to: a slot's replacement is not the dead actor
     submitted_at: float
     attempts: int
 
@@ -109,7 +110,7 @@ class GmfActorPool:
         self.actors = [self._spawn() for _ in range(ray_config.num_gmf_actors)]
         self._in_flight: dict[ray.ObjectRef, _InFlight] = {}
         self.stats = GmfPoolStats()
-        self.last_latency_s: float | None = None
+        self._latencies: list[float] = []
 
     # -- scheduling
 
@@ -130,7 +131,7 @@ class GmfActorPool:
     def _dispatch(self, request, attempts: int, submitted_at: float, exclude: int | None = None):
         index = self._least_loaded(exclude)
         ref = self.actors[index].refine.remote(request)
-        self._in_flight[ref] = _InFlight(request, index, submitted_at, attempts)
+        self._in_flight[ref] = _InFlight(request, index, self.actors[index], submitted_at, attempts)
 
     def submit(self, requests: Sequence) -> int:
         """Queue refits; returns how many were accepted (the rest are dropped and counted)."""
@@ -144,10 +145,14 @@ class GmfActorPool:
             accepted += 1
         return accepted
 
-    def _replace_dead(self, index: int) -> None:
+    def _replace_dead(self, item: _InFlight) -> None:
+        """Start a replacement for the actor ``item`` was sent to, once per dead actor: its
+        other requests fail in this poll or a later one, after the slot was refilled."""
+        if self.actors[item.actor_index] is not item.actor:
+            return
         self.stats.actor_deaths += 1
-        log.warning("GMF actor %d died; starting a replacement", index)
-        self.actors[index] = self._spawn()
+        log.warning("GMF actor %d died; starting a replacement", item.actor_index)
+        self.actors[item.actor_index] = self._spawn()
 
     def poll(self, timeout_s: float = 0.0) -> list:
         """Finished refits (``RefinedQuad``), waiting at most ``timeout_s`` for the first."""
@@ -157,15 +162,12 @@ class GmfActorPool:
         ready, _ = ray.wait(
             list(self._in_flight), num_returns=len(self._in_flight), timeout=max(0.0, timeout_s)
         )
-        dead: set[int] = set()
         for ref in ready:
             item = self._in_flight.pop(ref)
             try:
                 result = ray.get(ref, timeout=1.0)
             except RayActorError:
-                if item.actor_index not in dead:
-                    dead.add(item.actor_index)
-                    self._replace_dead(item.actor_index)
+                self._replace_dead(item)
                 self._retry(item)
                 continue
             except GetTimeoutError:  # pragma: no cover - ready refs resolve at once
@@ -178,7 +180,7 @@ class GmfActorPool:
             latency = time.monotonic() - item.submitted_at
             self.stats.completed += 1
             self.stats.latency_sum_s += latency
-            self.last_latency_s = latency
+            self._latencies.append(latency)
             results.append(result)
         self._expire()
         return results
@@ -202,6 +204,11 @@ class GmfActorPool:
     def queue_depth(self) -> int:
         """Requests submitted and not yet returned by ``poll``."""
         return len(self._in_flight)
+
+    def take_latencies(self) -> list[float]:
+        """Submit-to-result seconds of each refit ``poll`` returned since the last call."""
+        latencies, self._latencies = self._latencies, []
+        return latencies
 
     def actor_pids(self) -> list[int]:
         return ray.get([a.pid.remote() for a in self.actors])

@@ -35,6 +35,8 @@ class LedgerSummary:
             after resuming from an older checkpoint.
         max_step: the highest step any attempt finished.
         workers: every worker that registered.
+        data_starts: ``(dataset, step)`` each time a worker group's datasets were built:
+            the checkpoint step whose data position they read on from (0: the start).
     """
 
     bad_files: tuple[tuple[str, str], ...] = ()
@@ -43,6 +45,7 @@ class LedgerSummary:
     steps_redone: int = 0
     max_step: int = 0
     workers: tuple[WorkerInfo, ...] = field(default_factory=tuple)
+    data_starts: tuple[tuple[str, int], ...] = ()
 
     @property
     def num_bad_files(self) -> int:
@@ -70,6 +73,7 @@ class RunLedger:
         self._redone = 0
         self._max_step = 0
         self._workers: list[WorkerInfo] = []
+        self._data_starts: list[tuple[str, int]] = []
 
     def record_bad(self, path: str, error: str) -> None:
         self._bad.setdefault(path, error)
@@ -81,6 +85,9 @@ class RunLedger:
             self._restored.append(restored_step)
             self._redone += count_redone_steps(self._max_step, restored_step)
         return self._attempts
+
+    def record_data_start(self, dataset: str, step: int) -> None:
+        self._data_starts.append((dataset, step))
 
     def register_worker(self, attempt: int, rank: int, pid: int, node_id: str) -> None:
         self._workers.append(WorkerInfo(attempt, rank, pid, node_id))
@@ -102,4 +109,5 @@ class RunLedger:
             steps_redone=self._redone,
             max_step=self._max_step,
             workers=tuple(self._workers),
+            data_starts=tuple(self._data_starts),
         )

@@ -30,7 +30,9 @@ from omnipq.distributed.data import (
     LABELLED,
     UNLABELLED,
     CyclingShard,
-    build_datasets,
+    ScanPools,
+    pool_dataset,
+    resolve_pools,
     step_inputs_from_views,
 )
 from omnipq.distributed.ledger import LedgerSummary, RunLedger
@@ -132,6 +134,10 @@ def train_worker(loop_config: dict) -> None:
     rank, world = context.get_world_rank(), context.get_world_size()
     is_rank0 = rank == 0
     device = ray.train.torch.get_device()
+    if config.train.num_threads > 0:  # as the local mode: N workers on one box share its cores
+        import torch
+
+        torch.set_num_threads(config.train.num_threads)
 
     # Same seed on every rank: student and teacher start identical (DDP would only
     # broadcast the student).
@@ -157,12 +163,10 @@ def train_worker(loop_config: dict) -> None:
 
     with_unlabelled = uses_unlabelled(config.semi.method)
     labelled = CyclingShard(ray.train.get_dataset_shard(LABELLED), config.train.batch_size, True)
-    labelled.epoch = int(extra.get("labelled_epoch", 0))
     unlabelled = None
     if with_unlabelled:
         per_step = config.semi.unlabelled_per_batch or config.train.batch_size
         unlabelled = CyclingShard(ray.train.get_dataset_shard(UNLABELLED), per_step, False)
-        unlabelled.epoch = int(extra.get("unlabelled_epoch", 0))
     refiner, bank, gmf_mode = _build_refiner(config, rank)
     sink = RayMetricsSink(rank=rank, run_name=config.run.name)
     totals = RankTotals()
@@ -171,9 +175,9 @@ def train_worker(loop_config: dict) -> None:
     last_reported = -1
 
     def report_now() -> None:
+        # The digests are taken as the steps left the teacher (each step ends with the
+        # buffer sync): proof that the per-step sync works, not one made for the report.
         nonlocal last_reported
-        if state.teacher is not None:
-            synchronize_teacher_buffers(state.teacher)
         local = json.dumps(
             {
                 "totals": asdict(totals)
@@ -207,12 +211,8 @@ def train_worker(loop_config: dict) -> None:
         }
         if is_rank0:
             history.append({k: v for k, v in metrics.items() if not isinstance(v, list | dict)})
-        position = {
-            "labelled_epoch": labelled.epoch,
-            "unlabelled_epoch": unlabelled.epoch if unlabelled is not None else 0,
-            "history": history,
-        }
-        _report(state, config, metrics, history, is_rank0, position, sink)
+        # The data position is the step (PositionedDataset); the history rides along.
+        _report(state, config, metrics, history, is_rank0, {"history": history}, sink)
         last_reported = state.step
 
     try:
@@ -229,7 +229,7 @@ def train_worker(loop_config: dict) -> None:
             finished = time.perf_counter()
             sink.observe_step(last_metrics, finished - started, started - waited)
             if refiner is not None:
-                sink.observe_gmf(refiner.queue_depth, getattr(refiner, "last_latency_s", None))
+                sink.observe_gmf(refiner.queue_depth, refiner.take_latencies())
             totals.steps += 1
             totals.labelled_scans += last_metrics.num_labelled
             totals.unlabelled_scans += last_metrics.num_unlabelled
@@ -290,7 +290,12 @@ class RunSummary:
 
 def storage_for(config: JobConfig):
     """(storage_path, storage_filesystem) for ``RunConfig``: a local folder or an S3 prefix."""
-    path = config.ray.storage_path or str(Path(config.run.out_dir).resolve() / "ray")
+    return _storage_location(
+        config.ray.storage_path or str(Path(config.run.out_dir).resolve() / "ray")
+    )
+
+
+def _storage_location(path: str):
     if "://" not in path:
         return str(Path(path).resolve()), None
     import pyarrow.fs
@@ -299,6 +304,44 @@ def storage_for(config: JobConfig):
 
     fs, inner = resolve_location(path)
     return inner, pyarrow.fs.PyFileSystem(pyarrow.fs.FSSpecHandler(fs))
+
+
+def latest_checkpoint_step(storage: str, run_name: str) -> int:
+    """The step of the run's latest registered checkpoint, 0 when it has none: the step a
+    worker group that starts now restores (Train resumes from the latest checkpoint)."""
+    path, filesystem = _storage_location(storage)
+    try:
+        result = ray.train.Result.from_path(f"{path.rstrip('/')}/{run_name}", filesystem)
+    except (RuntimeError, OSError):  # no run folder or no snapshot yet
+        return 0
+    if result.checkpoint is None:
+        return 0
+    return int((result.metrics or {}).get("step", 0))
+
+
+@dataclass(frozen=True)
+class PositionedDataset:
+    """The dataset factory Train calls each time it starts a worker group (the first and
+    every restart): the pool in its seeded order from the position of the checkpoint that
+    group restores, so a resumed run reads on instead of starting the order again.
+
+    Fields:
+        config, pools: the job and its resolved file lists.
+        name: ``labelled`` or ``unlabelled``.
+        ledger: the run's :class:`RunLedger` (bad files; the start of each attempt's data).
+        storage: the run's storage root (absolute path or URI, as ``storage_for``).
+    """
+
+    config: JobConfig
+    pools: ScanPools
+    name: str
+    ledger: object
+    storage: str
+
+    def __call__(self):
+        step = latest_checkpoint_step(self.storage, self.config.run.name)
+        self.ledger.record_data_start.remote(self.name, step)
+        return pool_dataset(self.config, self.pools, self.name, self.ledger, step)
 
 
 def build_trainer(config: JobConfig, ledger, datasets: dict):
@@ -372,9 +415,14 @@ def run_training(
     ).remote()
     if on_ledger is not None:
         on_ledger(ledger)
-    datasets, pools = build_datasets(config, ledger)
-    if materialize:
-        datasets = {name: ds.materialize() for name, ds in datasets.items()}
+    pools = resolve_pools(config.data, config.semi.method)
+    names = [LABELLED] + ([UNLABELLED] if pools.unlabelled else [])
+    if materialize:  # from the start of the order: the benchmark runs fresh names only
+        datasets = {n: pool_dataset(config, pools, n, ledger).materialize() for n in names}
+    else:
+        path, filesystem = storage_for(config)
+        storage = path if filesystem is None else config.ray.storage_path
+        datasets = {n: PositionedDataset(config, pools, n, ledger, storage) for n in names}
     trainer = build_trainer(config, ledger, datasets)
     started = time.perf_counter()
     result = trainer.fit()

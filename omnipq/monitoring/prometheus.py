@@ -5,6 +5,8 @@ Scrape ``http://HOST:PORT/metrics`` when ``port`` is given; tests read the regis
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
 from omnipq.monitoring.values import LATENCY_BUCKETS, step_values
@@ -91,10 +93,10 @@ class PrometheusSink:
     def observe_checkpoint(self, seconds: float) -> None:
         self.checkpoint_time.observe(seconds)
 
-    def observe_gmf(self, queue_depth: int, latency_seconds: float | None) -> None:
+    def observe_gmf(self, queue_depth: int, latencies_seconds: Sequence[float]) -> None:
         self.gmf_queue.set(queue_depth)
-        if latency_seconds is not None:
-            self.gmf_latency.observe(latency_seconds)
+        for latency in latencies_seconds:
+            self.gmf_latency.observe(latency)
 
     def close(self) -> None:
         if self.server is not None:

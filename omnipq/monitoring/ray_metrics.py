@@ -7,6 +7,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from ray.util.metrics import Counter, Gauge, Histogram
 
 from omnipq.monitoring.values import LATENCY_BUCKETS, step_values
@@ -96,7 +98,7 @@ class RayMetricsSink:
     def observe_checkpoint(self, seconds: float) -> None:
         self.checkpoint_time.observe(seconds, tags=self.tags)
 
-    def observe_gmf(self, queue_depth: int, latency_seconds: float | None) -> None:
+    def observe_gmf(self, queue_depth: int, latencies_seconds: Sequence[float]) -> None:
         self.gmf_queue.set(queue_depth, tags=self.tags)
-        if latency_seconds is not None:
-            self.gmf_latency.observe(latency_seconds, tags=self.tags)
+        for latency in latencies_seconds:
+            self.gmf_latency.observe(latency, tags=self.tags)

@@ -5,6 +5,7 @@ Prometheus in the local mode, Ray metrics in the workers.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Protocol
 
 from omnipq.training.records import StepMetrics
@@ -19,8 +20,9 @@ class MetricsSink(Protocol):
     def observe_checkpoint(self, seconds: float) -> None:
         """After a checkpoint was written."""
 
-    def observe_gmf(self, queue_depth: int, latency_seconds: float | None) -> None:
-        """After the pseudo-label pool was polled."""
+    def observe_gmf(self, queue_depth: int, latencies_seconds: Sequence[float]) -> None:
+        """After the pseudo-label pool was polled: its depth, and the submit-to-result time
+        of each refit that came back since the last call (each observed once)."""
 
 
 class NullSink:
@@ -34,5 +36,5 @@ class NullSink:
     def observe_checkpoint(self, seconds: float) -> None:
         pass
 
-    def observe_gmf(self, queue_depth: int, latency_seconds: float | None) -> None:
+    def observe_gmf(self, queue_depth: int, latencies_seconds: Sequence[float]) -> None:
         pass

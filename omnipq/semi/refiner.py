@@ -92,8 +92,9 @@ def refine_request(
 class PseudoLabelRefiner(Protocol):
     """Where refinement requests go and results come back from."""
 
-    def submit(self, requests: list[RefineRequest]) -> None:
-        """Queue requests (may compute them right away)."""
+    def submit(self, requests: list[RefineRequest]) -> int:
+        """Queue requests (may compute them right away); returns how many were taken (the
+        rest were dropped: the queue was full)."""
         ...
 
     def poll(self, timeout_s: float = 0.0) -> list[RefinedQuad]:
@@ -103,6 +104,10 @@ class PseudoLabelRefiner(Protocol):
     @property
     def queue_depth(self) -> int:
         """Requests submitted and not yet finished."""
+        ...
+
+    def take_latencies(self) -> list[float]:
+        """Submit-to-result seconds of each refit finished since the last call."""
         ...
 
     def close(self) -> None: ...
@@ -115,12 +120,16 @@ class InProcessRefiner:
         self.config = config
         self._generator = torch.Generator().manual_seed(seed)
         self._done: list[RefinedQuad] = []
+        self._latencies: list[float] = []
         self._closed = False
 
-    def submit(self, requests: list[RefineRequest]) -> None:
+    def submit(self, requests: list[RefineRequest]) -> int:
         if self._closed:
             raise RuntimeError("InProcessRefiner is closed")
-        self._done.extend(refine_request(r, self.config, self._generator) for r in requests)
+        done = [refine_request(r, self.config, self._generator) for r in requests]
+        self._done.extend(done)
+        self._latencies.extend(r.seconds for r in done)
+        return len(done)
 
     def poll(self, timeout_s: float = 0.0) -> list[RefinedQuad]:
         done, self._done = self._done, []
@@ -129,6 +138,10 @@ class InProcessRefiner:
     @property
     def queue_depth(self) -> int:
         return 0  # nothing is ever pending: submit finished the work
+
+    def take_latencies(self) -> list[float]:
+        latencies, self._latencies = self._latencies, []
+        return latencies
 
     def close(self) -> None:
         self._closed = True

@@ -131,7 +131,7 @@ def train_local(
             data_seconds = step_started - waited
             sink.observe_step(metrics, step_seconds, data_seconds)
             if refiner is not None:
-                sink.observe_gmf(refiner.queue_depth, None)
+                sink.observe_gmf(refiner.queue_depth, refiner.take_latencies())
             totals["requested"] += metrics.pseudo_labels_requested
             totals["accepted"] += metrics.pseudo_labels_accepted
             totals["missed"] += metrics.pseudo_labels_missed

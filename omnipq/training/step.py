@@ -101,18 +101,17 @@ def request_refits(
 def collect_refits(
     refiner: PseudoLabelRefiner, requests: list[RefineRequest], asynchronous: bool
 ) -> tuple[list[RefinedQuad], int]:
-    """Submit and poll. Returns (every result that came back, how many of ``requests`` did not).
+    """Submit and poll. Returns (every result that came back, how many of ``requests`` will
+    give no pseudo-label).
 
-    Synchronous mode waits (up to SYNC_REFIT_TIMEOUT_S) for this step's own refits;
-    asynchronous mode takes whatever is ready now, from this or earlier steps.
+    Synchronous mode waits (up to SYNC_REFIT_TIMEOUT_S) for this step's own refits: the
+    ones that did not come back are missed. Asynchronous mode takes whatever is ready now,
+    from this or earlier steps; its misses are the requests the full queue dropped (the
+    pool counts the ones that time out later, ``GmfPoolStats.timed_out``).
     """
-    if requests:
-        refiner.submit(requests)
+    taken = refiner.submit(requests) if requests else 0
     if asynchronous:
-        results = list(refiner.poll(0.0))
-        mine = {(r.scan_id, r.teacher_step) for r in requests}
-        returned = sum((r.scan_id, r.teacher_step) in mine for r in results)
-        return results, len(requests) - returned
+        return list(refiner.poll(0.0)), len(requests) - taken
     waiting = {(r.scan_id, r.teacher_step) for r in requests}
     results: list[RefinedQuad] = []
     deadline = time.monotonic() + SYNC_REFIT_TIMEOUT_S
