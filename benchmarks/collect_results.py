@@ -55,6 +55,10 @@ def main() -> None:
             continue
         # Relative links in results/<name>.md point into results/; RESULTS.md sits one up.
         text = re.sub(r"\]\((?![a-z]+:|/|results/)", "](results/", path.read_text().strip())
+        plot = path.parent / "semi_f1_vs_fraction.png"  # an experiment grid's plot, beside it
+        if path.name == "semi.md" and plot.exists():
+            link = plot.relative_to(HERE).as_posix()
+            text += f"\n\n![F1 vs label fraction]({link})"
         parts.append(f"\n## {title}\n\n{text}\n")
     (HERE / "RESULTS.md").write_text("\n".join(parts))
     print(f"wrote {HERE / 'RESULTS.md'}")

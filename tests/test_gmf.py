@@ -437,8 +437,12 @@ def test_refiner_protocol_and_bank():
     newer = RefinedQuad("scan_a", 20, good.quad + 1, 400, 0.1, quad)
     older = RefinedQuad("scan_a", 5, good.quad - 1, 400, 0.1, quad)
     failed = RefinedQuad("scan_a", 30, None, 3, 0.1, quad)
+    before = bank.digest()
     bank.update([newer, older, failed])
     assert bank.lookup("scan_a") is newer
+    other = PseudoLabelBank()
+    other.update([older, newer])  # same labels in another order: same digest
+    assert other.digest() == bank.digest() != before
     assert bank.lookup("scan_a", min_teacher_step=25) is None
     assert len(bank) == 1 and "scan_a" in bank
 

@@ -92,7 +92,9 @@ def test_two_node_fit_teacher_identical_and_resume(two_nodes, workdir):
     assert m["teacher_identical"] and len(set(m["teacher_digests"])) == 1
     assert m["totals"]["steps"] == 2 * config.train.num_steps  # both ranks, every step
     assert m["totals"]["labelled_scans"] == 2 * config.train.num_steps * config.train.batch_size
-    assert m["totals"]["pseudo_labels_requested"] >= m["totals"]["gmf"]["completed"]
+    assert m["totals"]["pseudo_labels_requested"] >= m["totals"]["gmf"]["completed"] > 0
+    # Every rank's refits reach every rank's bank (a scan goes to either rank next time).
+    assert m["bank_identical"] and m["bank_size"] > 0
     ckpt = Path(summary.checkpoint)
     assert (ckpt / "state.pt").is_file()
     history = [json.loads(line) for line in (ckpt / "metrics.jsonl").read_text().splitlines()]

@@ -80,10 +80,15 @@ def module_digest(module: nn.Module) -> str:
     return digest.hexdigest()
 
 
-def gather_strings(value: str) -> list[str]:
-    """Collective: one string from each rank, on every rank."""
+def gather_objects(value: object) -> list:
+    """Collective: one picklable object from each rank, on every rank (rank order)."""
     if not (dist.is_available() and dist.is_initialized()):
         return [value]
-    out: list[str | None] = [None] * dist.get_world_size()
+    out: list = [None] * dist.get_world_size()
     dist.all_gather_object(out, value)
-    return [str(v) for v in out]
+    return out
+
+
+def gather_strings(value: str) -> list[str]:
+    """Collective: one string from each rank, on every rank."""
+    return [str(v) for v in gather_objects(value)]

@@ -36,7 +36,12 @@ from omnipq.distributed.data import (
     step_inputs_from_views,
 )
 from omnipq.distributed.ledger import LedgerSummary, RunLedger
-from omnipq.distributed.sync import gather_strings, module_digest, synchronize_teacher_buffers
+from omnipq.distributed.sync import (
+    gather_objects,
+    gather_strings,
+    module_digest,
+    synchronize_teacher_buffers,
+)
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +85,39 @@ class RankTotals:
         return out
 
 
+class RankSharedRefiner:
+    """One rank's view of its GMF actor pool, with every rank's returned refits shared.
+
+    Ray Data hands a scan to whichever rank asks next, so a pseudo-label refined for one
+    rank is mostly used by another: each ``poll`` gathers the results of all ranks, and
+    every rank's bank holds every label. ``poll`` is therefore a collective; the
+    asynchronous train step polls exactly once per step on every rank.
+    """
+
+    def __init__(self, pool):
+        self.pool = pool
+
+    def submit(self, requests) -> int:
+        return self.pool.submit(requests)
+
+    def poll(self, timeout_s: float = 0.0) -> list:
+        return [r for part in gather_objects(self.pool.poll(timeout_s)) for r in part]
+
+    @property
+    def queue_depth(self) -> int:
+        return self.pool.queue_depth
+
+    @property
+    def stats(self):
+        return self.pool.stats
+
+    def take_latencies(self) -> list[float]:
+        return self.pool.take_latencies()
+
+    def close(self) -> None:
+        self.pool.close()
+
+
 def _build_refiner(config: JobConfig, rank: int):
     """(refiner, bank, mode) for GMF runs, (None, None, "none") otherwise."""
     if not uses_gmf(config.semi.method):
@@ -91,7 +129,7 @@ def _build_refiner(config: JobConfig, rank: int):
         from omnipq.distributed.gmf_pool import GmfActorPool
 
         return (
-            GmfActorPool(config.semi, config.ray, seed=seed),
+            RankSharedRefiner(GmfActorPool(config.semi, config.ray, seed=seed)),
             PseudoLabelBank(),
             "async-actor-pool",
         )
@@ -185,6 +223,7 @@ def train_worker(loop_config: dict) -> None:
                 "teacher": module_digest(state.teacher) if state.teacher is not None else "",
                 "student": module_digest(state.student_module),
                 "node": node_id,
+                "bank": bank.digest() if bank is not None else "",
             }
         )
         gathered = [json.loads(s) for s in gather_strings(local)]
@@ -206,6 +245,8 @@ def train_worker(loop_config: dict) -> None:
             "totals": asdict(summed),
             "teacher_digests": digests,
             "teacher_identical": len(set(digests)) == 1,
+            "bank_size": len(bank) if bank is not None else 0,
+            "bank_identical": len({row["bank"] for row in gathered}) == 1,
             "worker_nodes": [row["node"] for row in gathered],
             "gmf_mode": gmf_mode,
         }

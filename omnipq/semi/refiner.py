@@ -10,6 +10,7 @@ calls the same :func:`refine_request`. Everything crossing this boundary is nump
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -181,6 +182,11 @@ class PseudoLabelBank:
 
     def __len__(self) -> int:
         return len(self._labels)
+
+    def digest(self) -> str:
+        """A hash of which label (scan, teacher step) the bank holds for each scan."""
+        keys = sorted((scan_id, r.teacher_step) for scan_id, r in self._labels.items())
+        return hashlib.sha256(repr(keys).encode()).hexdigest()[:16]
 
     def __contains__(self, scan_id: object) -> bool:
         return scan_id in self._labels
