@@ -5,6 +5,7 @@ metadata:
   name: omnipq
 spec:
   rayVersion: "2.61.0"
+  authOptions: {mode: token}   # KubeRay v1.5.1+: a token Secret, set on every pod
   enableInTreeAutoscaling: true
   headGroupSpec:
     rayStartParams:

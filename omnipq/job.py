@@ -60,11 +60,32 @@ def load_job(path: str, overrides: list[str]) -> tuple[JobConfig, dict[str, Synt
     return config, specs
 
 
-def absolute_local_paths(config: JobConfig) -> JobConfig:
-    """Local data and output folders as absolute paths: Ray workers have another cwd."""
+def output_root(cwd: Path | None = None) -> Path:
+    """Where relative output folders (``run.out_dir``, ``ray.storage_path``) resolve.
 
-    def fix(location: str) -> str:
-        return location if not location or "://" in location else str(Path(location).resolve())
+    The cwd, except under ``ray job submit --working-dir``: there the cwd is the upload's
+    package copy (``.../_ray_pkg_<content hash>``), which a changed file replaces (so a
+    rerun would not find its checkpoints) and the Ray session deletes. There: ~/omnipq.
+    """
+    cwd = cwd or Path.cwd()
+    if any(part.startswith("_ray_pkg_") for part in cwd.parts):
+        return Path.home() / "omnipq"
+    return cwd
+
+
+def absolute_local_paths(config: JobConfig, cwd: Path | None = None) -> JobConfig:
+    """Local data and output folders as absolute paths: Ray workers have another cwd.
+
+    Data resolves against the cwd (files uploaded with the working dir live there);
+    outputs against :func:`output_root`.
+    """
+    cwd = cwd or Path.cwd()
+    outputs = output_root(cwd)
+
+    def fix(location: str, root: Path = cwd) -> str:
+        if not location or "://" in location:
+            return location
+        return str((root / Path(location).expanduser()).resolve())
 
     data = replace(
         config.data,
@@ -72,8 +93,8 @@ def absolute_local_paths(config: JobConfig) -> JobConfig:
         val=fix(config.data.val),
         unlabelled=fix(config.data.unlabelled),
     )
-    run = replace(config.run, out_dir=fix(config.run.out_dir))
-    ray_section = replace(config.ray, storage_path=fix(config.ray.storage_path))
+    run = replace(config.run, out_dir=fix(config.run.out_dir, outputs))
+    ray_section = replace(config.ray, storage_path=fix(config.ray.storage_path, outputs))
     return replace(config, data=data, run=run, ray=ray_section)
 
 

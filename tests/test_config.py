@@ -69,3 +69,27 @@ def test_bad_toml_names_the_file(tmp_path):
     path.write_text("[train\nnum_steps = 3")
     with pytest.raises(ConfigError, match="broken.toml"):
         load_config(path)
+
+
+def test_outputs_of_a_submitted_job_outlive_its_package_copy(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from omnipq.config import JobConfig, RunConfig
+    from omnipq.job import absolute_local_paths
+
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    config = replace(JobConfig(), run=replace(RunConfig(), out_dir="runs"))
+    config = replace(config, data=replace(config.data, train="data/train"))
+    package = tmp_path / "session" / "working_dir_files" / "_ray_pkg_0123abcd"
+    submitted = absolute_local_paths(config, cwd=package)
+    assert submitted.run.out_dir == str(tmp_path / "home" / "omnipq" / "runs")
+    assert submitted.data.train == str(package / "data" / "train")  # uploaded with the job
+    direct = absolute_local_paths(config, cwd=tmp_path)
+    assert direct.run.out_dir == str(tmp_path / "runs")
+    assert direct.data.train == str(tmp_path / "data" / "train")
+    assert (
+        absolute_local_paths(
+            replace(config, run=replace(config.run, out_dir="s3://b/runs")), cwd=package
+        ).run.out_dir
+        == "s3://b/runs"
+    )

@@ -37,6 +37,13 @@ def head(s3_server, tmp_path_factory):
         RAY_DISABLE_USAGE_STATS="1",
         PATH=f"{BIN}:{os.environ['PATH']}",
     )
+    # Ray 2.61: `ray start --head` refuses to start without a token (what a user runs once).
+    subprocess.run(
+        [str(BIN / "ray"), "get-auth-token", "--generate"],
+        env=env,
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
     dash = _free_port()
     tmp = tmp_path_factory.mktemp("ray-head")
     proc = subprocess.Popen(
