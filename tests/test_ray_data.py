@@ -100,6 +100,28 @@ def test_prepare_block_keeps_the_good_rows_of_a_block_in_order(tmp_path):
     assert all(bad[k].shape == (0, *columns[k].shape[1:]) for k in columns)
 
 
+def test_a_file_failing_in_preprocessing_costs_only_its_row(tmp_path, monkeypatch):
+    # Fault injection: open3d raising on one scan (a RuntimeError, not a ScanError).
+    import omnipq.data.preprocess as preprocess
+    from omnipq.data.store import encode_scan
+
+    real = preprocess.ensure_normals
+
+    def flaky(scan):
+        if scan.scan_id == "b":  # ids come from the file names
+            raise RuntimeError("[Open3D] KDTree build failed")
+        return real(scan)
+
+    monkeypatch.setattr(preprocess, "ensure_normals", flaky)
+    rng = np.random.default_rng(2)
+    data = [
+        encode_scan(Scan(f"s{i}", rng.normal(size=(300, 3)).astype(np.float32))) for i in range(3)
+    ]
+    block = {"bytes": np.array(data, dtype=object), "path": np.array(["a", "b", "c"])}
+    columns = prepare_block(block, num_points=64, base_seed=0, drop_walls=True, need_normals=True)
+    assert list(columns["scan_id"]) == ["a", "c"]
+
+
 @pytest.fixture(scope="module")
 def big_pool(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("pool")

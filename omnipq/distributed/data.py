@@ -162,11 +162,14 @@ def prepare_row(
         # "invariant transformation" is two independent subsamples).
         salt = int(np.random.default_rng().integers(1 << 30))
         student, teacher = prepare_views(scan, num_points, scan_seed(base_seed, scan.scan_id, salt))
-    except (ScanError, ValueError) as error:
-        log.warning("skipping bad scan %s: %s", path, error)
+    # Any failure of one file (a bad record, open3d's RuntimeError on degenerate points, a
+    # MemoryError on a huge scan) costs that file only: counted, logged with its path.
+    except Exception as error:  # noqa: BLE001
+        message = str(error) if isinstance(error, ScanError) else f"{type(error).__name__}: {error}"
+        log.warning("skipping bad scan %s: %s", path, message)
         if ledger is not None:
-            ledger.record_bad.remote(path, str(error))
-        return empty_row(path, num_points, str(error))
+            ledger.record_bad.remote(path, message)
+        return empty_row(path, num_points, message)
     walls = np.zeros((MAX_WALLS, WALL_DIM), np.float32)
     num_walls = -1
     if student.walls is not None:
