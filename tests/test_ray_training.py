@@ -151,6 +151,12 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
     assert restored in (3, 6) and restored <= step_at_kill
     assert summary.ledger.steps_redone >= step_at_kill - restored >= 0
     assert summary.metrics["restored_from_step"] == restored
+    # Student AND teacher came from that checkpoint (its report recorded their digests).
+    ckpt = Path(summary.checkpoint)
+    history = [json.loads(line) for line in (ckpt / "metrics.jsonl").read_text().splitlines()]
+    (at_restore,) = [row for row in history if row["step"] == restored and row["attempt"] == 1]
+    assert summary.metrics["restored_teacher_digest"] == at_restore["teacher_digest"]
+    assert summary.metrics["restored_student_digest"] == at_restore["student_digest"]
     # The restarted group's datasets start at the restored step's data position.
     starts = summary.ledger.data_starts
     assert [step for _, step in starts] == [0] * (len(starts) // 2) + [restored] * (

@@ -476,7 +476,7 @@ def run_training(
         name=config.run.name,
         steps=int(metrics.get("step", 0)),
         metrics=metrics,
-        checkpoint=checkpoint.path if checkpoint is not None else "",
+        checkpoint=_checkpoint_uri(config, checkpoint),
         ledger=ledger_summary,
         gmf_mode=str(metrics.get("gmf_mode", "none")),
         num_labelled_files=len(pools.labelled),
@@ -486,6 +486,16 @@ def run_training(
     )
     ray.kill(ledger)
     return summary
+
+
+def _checkpoint_uri(config: JobConfig, checkpoint) -> str:
+    """The checkpoint's location as a user passes it: Train gives S3 paths without a scheme."""
+    if checkpoint is None:
+        return ""
+    storage = config.ray.storage_path
+    if "://" in storage and "://" not in checkpoint.path:
+        return f"{storage.split('://', 1)[0]}://{checkpoint.path.lstrip('/')}"
+    return checkpoint.path
 
 
 def write_summary(summary: RunSummary, config: JobConfig) -> Path:
