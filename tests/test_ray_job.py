@@ -1,15 +1,19 @@
 """`ray start --head` on loopback + `jobs/submit.sh`: the smoke job succeeds, locally and
-with its pools read from and its checkpoints written to a moto S3 server."""
+with its pools read from and its checkpoints written to a moto S3 server; while it runs,
+the head's metrics port (token auth on) serves every metric the Grafana dashboard plots."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -44,7 +48,7 @@ def head(s3_server, tmp_path_factory):
         check=True,
         stdout=subprocess.DEVNULL,
     )
-    dash = _free_port()
+    dash, metrics = _free_port(), _free_port()
     tmp = tmp_path_factory.mktemp("ray-head")
     proc = subprocess.Popen(
         [
@@ -57,6 +61,7 @@ def head(s3_server, tmp_path_factory):
             "--num-cpus=2",
             "--dashboard-host=127.0.0.1",
             f"--dashboard-port={dash}",
+            f"--metrics-export-port={metrics}",
             "--disable-usage-stats",
             f"--temp-dir={tmp}",
         ],
@@ -67,6 +72,7 @@ def head(s3_server, tmp_path_factory):
     )
     address = f"http://127.0.0.1:{dash}"
     env["RAY_ADDRESS"] = address
+    env["OMNIPQ_TEST_METRICS_URL"] = f"http://127.0.0.1:{metrics}/metrics"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         ok = (
@@ -102,7 +108,30 @@ def submit(env: dict, *args: str) -> dict:
     return json.loads(line.removeprefix("OMNIPQ_SUMMARY "))
 
 
+class MetricNames(threading.Thread):
+    """Scrapes a Prometheus endpoint with the Ray token every second; keeps the names seen."""
+
+    def __init__(self, url: str):
+        super().__init__(daemon=True)
+        token = (Path.home() / ".ray" / "auth_token").read_text().strip()
+        self.request = urllib.request.Request(url, headers={"Authorization": f"Bearer {token}"})
+        self.names: set[str] = set()
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        while not self.done.wait(1.0):
+            try:
+                text = urllib.request.urlopen(self.request, timeout=5).read().decode()
+            except OSError:
+                continue
+            self.names |= {
+                re.split(r"[{ ]", line)[0] for line in text.splitlines() if line[:1].isalpha()
+            }
+
+
 def test_submitted_smoke_job_succeeds(head, tmp_path):
+    scraper = MetricNames(head["OMNIPQ_TEST_METRICS_URL"])
+    scraper.start()
     summary = submit(
         head,
         "--set",
@@ -117,6 +146,14 @@ def test_submitted_smoke_job_succeeds(head, tmp_path):
     assert summary["metrics"]["totals"]["steps"] == 12
     assert (Path(summary["checkpoint"]) / "state.pt").is_file()
     assert (tmp_path / "smoke" / "summary.json").is_file()
+    # Every series the dashboard queries was exported by the workers: Ray 2.61 names them
+    # ray_<name> plus the unit suffix "_1" of a dimensionless OpenTelemetry metric.
+    time.sleep(12)  # one more export interval after the last step
+    scraper.done.set()
+    scraper.join(timeout=10)
+    dashboard = (REPO / "cluster" / "grafana_dashboard.json").read_text()
+    plotted = set(re.findall(r"ray_omnipq_[a-z0-9_]*[a-z0-9]", dashboard))
+    assert len(plotted) >= 10 and plotted <= scraper.names, sorted(plotted - scraper.names)
 
 
 @pytest.mark.s3
