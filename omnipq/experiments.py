@@ -489,11 +489,11 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
         f"the range; {spec.pretrain_steps} supervised pretraining steps, then {spec.num_steps} "
         "steps per method. Cells of other n are medians over other seeds: compare methods "
         "by the paired differences below.",
-        "",
-        "| labelled | " + " | ".join(_columns(spec)) + " |",
-        "|---|" + "---|" * len(_columns(spec)),
     ]
-    lines += _fraction_rows(table["fractions"], spec)
+    if table["fractions"]:  # an omni-only grid has no fraction rows
+        lines += ["", "| labelled | " + " | ".join(_columns(spec)) + " |"]
+        lines += ["|---|" + "---|" * len(_columns(spec))]
+        lines += _fraction_rows(table["fractions"], spec)
     student = table.get("student", {})
     # Only where some method has a teacher (the baseline's student row is its own F1).
     if any(set(row) - {"baseline"} for row in student.get("fractions", {}).values()):
