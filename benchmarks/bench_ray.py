@@ -162,7 +162,7 @@ def _stream_into_worker(config, paths: list[str]) -> tuple[float, float]:
 
     from omnipq.distributed.data import scan_dataset
 
-    # Four epochs in one streamed pass, as a training run streams them (build_datasets):
+    # Four epochs in one streamed pass, as a training run streams them (pool_dataset):
     # the worker start-up and the first read are paid once, not per epoch. The first epoch
     # is the warm-up (Ray Data starts its task workers, each importing torch and open3d,
     # while it runs); a real pool of thousands of scans streams at the steady-state rate.

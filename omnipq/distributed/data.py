@@ -331,16 +331,6 @@ def pool_dataset(
     )
 
 
-def build_datasets(
-    config: JobConfig, ledger=None, start_step: int = 0
-) -> tuple[dict[str, ray.data.Dataset], ScanPools]:
-    """``{"labelled": ds, "unlabelled": ds}`` (the second only for semi-supervised runs),
-    positioned at ``start_step`` (:func:`pool_dataset`)."""
-    pools = resolve_pools(config.data, config.semi.method)
-    names = [LABELLED] + ([UNLABELLED] if pools.unlabelled else [])
-    return {n: pool_dataset(config, pools, n, ledger, start_step) for n in names}, pools
-
-
 # ---------------------------------------------------------------- rows -> StepInputs
 
 
