@@ -173,39 +173,30 @@ def test_pool_bigger_than_object_store_streams(big_pool):
                 # Both views are subsets of the scan's points, drawn with different seeds.
                 assert not np.array_equal(batch["student_points"], batch["teacher_points"])
             assert sorted(seen) == [f"scan{i:03d}" for i in range(NUM_GOOD)]
+
         # Several epochs in one streamed pass: every good scan once per epoch, bad files
         # recorded once however often they are met, a bad file costing only its own row.
-        two_epochs = scan_dataset(
-            pools.labelled[:8],
-            None,
-            num_points=128,
-            base_seed=0,
-            drop_walls=False,
-            need_normals=False,
-            # Uneven blocks (3 + 3 + 2 files per epoch, bad files among them).
-            ray_config=RayConfig(cpus_per_data_task=0.5, scans_per_block=3),
-            ledger=ledger,
-            num_passes=2,
-        )
-        seen = [str(s) for b in two_epochs.iter_batches(batch_size=4) for s in b["scan_id"]]
+        def two_epochs_ids(start: int) -> list[str]:
+            ds = scan_dataset(
+                pools.labelled[:8],
+                None,
+                num_points=128,
+                base_seed=0,
+                drop_walls=False,
+                need_normals=False,
+                # Uneven blocks (3 + 3 + 2 files per epoch, bad files among them).
+                ray_config=RayConfig(cpus_per_data_task=0.5, scans_per_block=3),
+                ledger=ledger,
+                num_passes=2,
+                start=start,
+            )
+            return [str(s) for b in ds.iter_batches(batch_size=4) for s in b["scan_id"]]
+
         good = [Path(p).stem for p in pools.labelled[:8] if "bad" not in p]
-        assert sorted(seen) == sorted(good * 2)
+        assert sorted(two_epochs_ids(0)) == sorted(good * 2)
         # A resumed run's dataset: the same seeded order without the files already read.
-        resumed = scan_dataset(
-            pools.labelled[:8],
-            None,
-            num_points=128,
-            base_seed=0,
-            drop_walls=False,
-            need_normals=False,
-            ray_config=RayConfig(cpus_per_data_task=0.5, scans_per_block=3),
-            ledger=ledger,
-            num_passes=2,
-            start=5,
-        )
         rest = [Path(p).stem for p in epoch_order(pools.labelled[:8], 2, 0)[5:] if "bad" not in p]
-        seen = [str(s) for b in resumed.iter_batches(batch_size=4) for s in b["scan_id"]]
-        assert sorted(seen) == sorted(rest) and len(rest) < len(good * 2)
+        assert sorted(two_epochs_ids(5)) == sorted(rest) and len(rest) < len(good * 2)
         summary = ray.get(ledger.summary.remote())
         assert sorted(Path(p).name for p, _ in summary.bad_files) == [
             "bad_empty.npz",
