@@ -204,7 +204,7 @@ def bench_data(config, paths: list[str], repeats: int) -> list[tuple[str, float,
     for _ in range(repeats):
         start = time.perf_counter()
         for path in paths:  # the plain loop: read, decode, sample two views
-            prepare_row({"bytes": Path(path).read_bytes(), "path": path}, k, 0, False, False)
+            prepare_row(path, 0, k, 0, False, False)
         local.append(len(paths) / (time.perf_counter() - start))  # one epoch: no start-up
         for share, (total, steady) in ray_rates.items():
             shared = replace(config, ray=replace(config.ray, cpus_per_data_task=share))

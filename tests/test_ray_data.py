@@ -3,6 +3,7 @@ counted and skipped, labelled = first int(N p) sorted ids, every good scan once 
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from omnipq.distributed.data import (  # noqa: E402
     labelled_split,
     passes_for_run,
     prepare_block,
+    prepare_row,
     resolve_pools,
     scan_dataset,
 )
@@ -53,10 +55,29 @@ def test_pools_of_a_fully_labelled_split_give_the_teacher_all_of_train(tmp_path)
 def test_epoch_order_is_a_sequence_of_distinct_seeded_permutations():
     paths = [f"/d/s{i}.npz" for i in range(20)]
     order = epoch_order(paths, 3, seed=7)
-    epochs = [order[i * 20 : (i + 1) * 20] for i in range(3)]
+    epochs = [[v.path for v in order[i * 20 : (i + 1) * 20]] for i in range(3)]
     assert len(order) == 60 and all(sorted(e) == sorted(paths) for e in epochs)
+    assert [v.epoch for v in order] == [i // 20 for i in range(60)]
     assert epochs[0] != epochs[1] != epochs[2]
     assert order == epoch_order(paths, 3, seed=7) and order != epoch_order(paths, 3, seed=8)
+
+
+def test_a_visits_views_depend_on_the_seed_scan_and_epoch_only(tmp_path):
+    rng = np.random.default_rng(3)
+    scan = Scan("room", rng.normal(size=(2000, 3)).astype(np.float32))
+    path = write_scan(scan, str(tmp_path))
+    kwargs = dict(num_points=256, drop_walls=True, need_normals=False)
+
+    def views(epoch: int, seed: int = 0) -> np.ndarray:
+        row = prepare_row(path, epoch, base_seed=seed, **kwargs)
+        assert row["ok"] and row["epoch"] == epoch
+        return np.stack([row["student_points"], row["teacher_points"]])
+
+    first = views(1)
+    assert np.array_equal(first, views(1))  # again, later, elsewhere: the same subsets
+    assert not np.array_equal(first, views(2)) and not np.array_equal(first, views(1, seed=1))
+    # The two views of a visit are two different subsets of the scan's points.
+    assert not np.array_equal(first[0], first[1])
 
 
 def test_passes_for_run_covers_the_run():
@@ -75,27 +96,26 @@ def test_data_start_is_the_scans_the_group_consumed():
 
 
 def test_prepare_block_keeps_the_good_rows_of_a_block_in_order(tmp_path):
-    from omnipq.data.store import encode_scan
-
     rng = np.random.default_rng(1)
     scans = [
         Scan(scan_id=f"s{i}", points=rng.normal(size=(500, 3)).astype(np.float32)) for i in range(3)
     ]
-    data = [encode_scan(scans[0]), b"not an npz", encode_scan(scans[1]), encode_scan(scans[2])]
-    paths = [str(tmp_path / f"{name}.npz") for name in ("s0", "bad", "s1", "s2")]
-    block = {"bytes": np.array(data, dtype=object), "path": np.array(paths)}
+    paths = [write_scan(scan, str(tmp_path)) for scan in scans]
+    (tmp_path / "bad.npz").write_bytes(b"not an npz")
+    paths.insert(1, str(tmp_path / "bad.npz"))
+    paths.append(str(tmp_path / "gone.npz"))  # listed, then deleted before the read
+    block = {"path": np.array(paths), "epoch": np.array([0, 0, 3, 1, 0])}
     kwargs = dict(num_points=64, base_seed=0, drop_walls=True, need_normals=False)
     columns = prepare_block(block, **kwargs)
     assert list(columns["scan_id"]) == ["s0", "s1", "s2"] and columns["ok"].all()
     assert list(columns["path"]) == [paths[0], paths[2], paths[3]]
+    assert list(columns["epoch"]) == [0, 3, 1]
     assert columns["student_points"].shape == (3, 64, 3) and columns["walls"].shape[0] == 3
     for i, scan in enumerate(scans):  # every view point is one of the scan's own points
         view = columns["student_points"][i].astype(np.float64)
         nearest = np.min(np.linalg.norm(view[:, None] - scan.points[None], axis=-1), axis=1)
         assert nearest.max() < 1e-6
-    bad = prepare_block(
-        {"bytes": np.array([b"x"], dtype=object), "path": np.array(["b"])}, **kwargs
-    )
+    bad = prepare_block({"path": np.array(paths[1:2]), "epoch": np.array([0])}, **kwargs)
     assert set(bad) == set(columns)
     assert all(bad[k].shape == (0, *columns[k].shape[1:]) for k in columns)
 
@@ -103,21 +123,21 @@ def test_prepare_block_keeps_the_good_rows_of_a_block_in_order(tmp_path):
 def test_a_file_failing_in_preprocessing_costs_only_its_row(tmp_path, monkeypatch):
     # Fault injection: open3d raising on one scan (a RuntimeError, not a ScanError).
     import omnipq.data.preprocess as preprocess
-    from omnipq.data.store import encode_scan
 
     real = preprocess.ensure_normals
 
     def flaky(scan):
-        if scan.scan_id == "b":  # ids come from the file names
+        if scan.scan_id == "b":
             raise RuntimeError("[Open3D] KDTree build failed")
         return real(scan)
 
     monkeypatch.setattr(preprocess, "ensure_normals", flaky)
     rng = np.random.default_rng(2)
-    data = [
-        encode_scan(Scan(f"s{i}", rng.normal(size=(300, 3)).astype(np.float32))) for i in range(3)
+    paths = [
+        write_scan(Scan(name, rng.normal(size=(300, 3)).astype(np.float32)), str(tmp_path))
+        for name in "abc"
     ]
-    block = {"bytes": np.array(data, dtype=object), "path": np.array(["a", "b", "c"])}
+    block = {"path": np.array(paths), "epoch": np.zeros(3, np.int64)}
     columns = prepare_block(block, num_points=64, base_seed=0, drop_walls=True, need_normals=True)
     assert list(columns["scan_id"]) == ["a", "c"]
 
@@ -139,9 +159,22 @@ def big_pool(tmp_path_factory) -> Path:
     return folder
 
 
-def test_pool_bigger_than_object_store_streams(big_pool):
+def _ids_and_views(ds) -> dict[tuple[str, int], np.ndarray]:
+    """(scan id, epoch) -> (2, K, 3) student and teacher views, of every row of one pass."""
+    views = {}
+    for batch in ds.iter_batches(batch_size=4, batch_format="numpy"):
+        assert batch["ok"].all()
+        for i, key in enumerate(zip(batch["scan_id"], batch["epoch"], strict=True)):
+            key = (str(key[0]), int(key[1]))
+            assert key not in views  # every good scan once per epoch
+            views[key] = np.stack([batch["student_points"][i], batch["teacher_points"][i]])
+    return views
+
+
+def test_pool_bigger_than_object_store_streams(big_pool, tmp_path):
     pool_mb = sum(p.stat().st_size for p in big_pool.iterdir()) / 2**20
     assert pool_mb > 2 * OBJECT_STORE_MB
+    spill = tmp_path / "spill"
     os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
     ray.init(
         address="local",
@@ -149,54 +182,73 @@ def test_pool_bigger_than_object_store_streams(big_pool):
         object_store_memory=OBJECT_STORE_MB * 2**20,
         include_dashboard=False,
         log_to_driver=False,
+        # Spilled objects land here: a pipeline that held the pool would spill.
+        _system_config={
+            "object_spilling_config": json.dumps(
+                {"type": "filesystem", "params": {"directory_path": str(spill)}}
+            )
+        },
     )
     try:
         ledger = RunLedger.remote()
         pools = resolve_pools(DataConfig(train=str(big_pool), labelled_fraction=1.0), "supervised")
         assert len(pools.labelled) == NUM_GOOD + NUM_BAD and pools.filesystem is None
-        ds = scan_dataset(
-            pools.labelled,
-            None,
-            num_points=128,
-            base_seed=0,
-            drop_walls=False,
-            need_normals=False,
-            ray_config=RayConfig(cpus_per_data_task=0.5),
-            ledger=ledger,
-        )
-        for _ in range(2):  # two passes: each good scan exactly once per pass
-            seen = []
-            for batch in ds.iter_batches(batch_size=4, batch_format="numpy"):
-                assert batch["student_points"].shape[1:] == (128, 3)
-                assert batch["ok"].all()
-                seen += list(batch["scan_id"])
-                # Both views are subsets of the scan's points, drawn with different seeds.
-                assert not np.array_equal(batch["student_points"], batch["teacher_points"])
-            assert sorted(seen) == [f"scan{i:03d}" for i in range(NUM_GOOD)]
 
-        # Several epochs in one streamed pass: every good scan once per epoch, bad files
-        # recorded once however often they are met, a bad file costing only its own row.
-        def two_epochs_ids(start: int) -> list[str]:
-            ds = scan_dataset(
-                pools.labelled[:8],
+        def dataset(paths, num_points: int, **kwargs):
+            return scan_dataset(
+                paths,
                 None,
-                num_points=128,
+                num_points=num_points,
                 base_seed=0,
                 drop_walls=False,
                 need_normals=False,
-                # Uneven blocks (3 + 3 + 2 files per epoch, bad files among them).
-                ray_config=RayConfig(cpus_per_data_task=0.5, scans_per_block=3),
                 ledger=ledger,
-                num_passes=2,
-                start=start,
+                **kwargs,
             )
-            return [str(s) for b in ds.iter_batches(batch_size=4) for s in b["scan_id"]]
+
+        # The prepared rows themselves outgrow the store: the views keep every point
+        # (K = N: 4 arrays of (N, 3) float32, 12 MB a row, 312 MB a pass through an 80 MB
+        # store), and nothing spills, so no more than a few blocks were ever held.
+        whole = dataset(
+            pools.labelled,
+            NUM_POINTS_PER_SCAN,
+            ray_config=RayConfig(cpus_per_data_task=0.5, scans_per_block=1),
+        )
+        rows, row_mb = 0, 0.0
+        for batch in whole.iter_batches(batch_size=1, batch_format="numpy"):
+            rows += 1
+            row_mb = sum(v.nbytes for v in batch.values()) / 2**20
+        assert rows == NUM_GOOD and rows * row_mb > 3 * OBJECT_STORE_MB
+        assert not spill.exists() or not any(spill.rglob("*"))
+
+        sampled = dataset(pools.labelled, 128, ray_config=RayConfig(cpus_per_data_task=0.5))
+        first = _ids_and_views(sampled)
+        assert sorted(first) == [(f"scan{i:03d}", 0) for i in range(NUM_GOOD)]
+        for views in first.values():  # two views drawn with different seeds
+            assert views.shape == (2, 128, 3) and not np.array_equal(views[0], views[1])
+        # A second pass repeats the same visits: the same views, whichever task drew them.
+        second = _ids_and_views(sampled)
+        assert all(np.array_equal(first[key], second[key]) for key in first)
+
+        # Several epochs in one streamed pass (uneven blocks of 3 + 3 + 2 files, bad files
+        # among them): every good scan once per epoch, each epoch with other views.
+        def two_epochs(start: int) -> dict[tuple[str, int], np.ndarray]:
+            block3 = RayConfig(cpus_per_data_task=0.5, scans_per_block=3)
+            return _ids_and_views(
+                dataset(pools.labelled[:8], 128, ray_config=block3, num_passes=2, start=start)
+            )
 
         good = [Path(p).stem for p in pools.labelled[:8] if "bad" not in p]
-        assert sorted(two_epochs_ids(0)) == sorted(good * 2)
-        # A resumed run's dataset: the same seeded order without the files already read.
-        rest = [Path(p).stem for p in epoch_order(pools.labelled[:8], 2, 0)[5:] if "bad" not in p]
-        assert sorted(two_epochs_ids(5)) == sorted(rest) and len(rest) < len(good * 2)
+        full = two_epochs(0)
+        assert sorted(full) == sorted((g, e) for g in good for e in (0, 1))
+        assert all(not np.array_equal(full[(g, 0)], full[(g, 1)]) for g in good)
+        # A resumed run's dataset: the seeded order without the visits already read, with
+        # the views the uninterrupted run drew for them.
+        rest = [(Path(v.path).stem, v.epoch) for v in epoch_order(pools.labelled[:8], 2, 0)[5:]]
+        rest = [key for key in rest if "bad" not in key[0]]
+        resumed = two_epochs(5)
+        assert sorted(resumed) == sorted(rest) and len(rest) < len(full)
+        assert all(np.array_equal(resumed[key], full[key]) for key in rest)
         summary = ray.get(ledger.summary.remote())
         assert sorted(Path(p).name for p, _ in summary.bad_files) == [
             "bad_empty.npz",

@@ -138,7 +138,7 @@ def decode_scan(data: bytes, source: str, scan_id: str | None = None) -> Scan:
     """Parse ``.npz`` bytes into a validated :class:`Scan`.
 
     Args:
-        data: the file's bytes (e.g. from Ray Data's ``read_binary_files``).
+        data: the file's bytes.
         source: the file's path or URL, for error messages; its stem is the scan id
             unless ``scan_id`` is given.
     Raises:

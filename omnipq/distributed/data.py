@@ -1,15 +1,20 @@
 """Ray Data pipelines: scan files -> decoded, validated, FPS-sampled views -> Train shards.
 
-The pool is streamed: files are read with ``read_binary_files(include_paths=True)``,
-decoded and preprocessed by Ray Data tasks with fractional CPUs, and handed to
-the Train workers through ``streaming_split(equal=True)`` (Train's ``DataConfig``).
-Nothing is materialised, so the pool may be larger than the object store.
+The pool is streamed: a dataset of visits, (path, epoch) pairs in the run's seeded order
+(:func:`epoch_order`), is read, decoded and preprocessed by Ray Data tasks with fractional
+CPUs, and handed to the Train workers through ``streaming_split(equal=True)`` (Train's
+``DataConfig``). Nothing is materialised, so the pool may be larger than the object store.
 
-A bad file costs only itself: its decode returns ``ok=False`` with the error, records the
-path in the run ledger, and the row is dropped from its block (:func:`prepare_block`).
+A visit's two FPS views are a pure function of (job seed, scan id, epoch), whichever
+task or worker prepares it and whenever: a resumed run sees the views the uninterrupted
+one would have seen, and every epoch other subsets than the last.
+
+A bad file costs only itself: its read or decode returns ``ok=False`` with the error,
+records the path in the run ledger, and the row is dropped from its block
+(:func:`prepare_block`).
 
 Row schema after :func:`prepare_block` (K = ``model.num_points``, G = ``MAX_WALLS``):
-    scan_id: str; path: str; ok: bool; error: str;
+    scan_id: str; path: str; epoch: int; ok: bool; error: str;
     student_points, teacher_points: (K, 3) float32;
     student_normals, teacher_normals: (K, 3) float32;
     walls: (G, 8) float32 zero-padded; num_walls: int (-1 when unlabelled).
@@ -111,18 +116,20 @@ def resolve_pools(config: DataConfig, semi_method: str) -> ScanPools:
 # ---------------------------------------------------------------- per-scan preprocessing
 
 
-def scan_seed(base_seed: int, scan_id: str, salt: int) -> int:
-    """A stable 63-bit seed for one scan's FPS start points (independent of the worker)."""
-    digest = hashlib.blake2b(f"{base_seed}:{scan_id}:{salt}".encode(), digest_size=8).digest()
+def scan_seed(base_seed: int, scan_id: str, epoch: int) -> int:
+    """A stable 63-bit seed for one visit's FPS views: a pure function of the job seed, the
+    scan and the epoch (never of the worker, the task or the time)."""
+    digest = hashlib.blake2b(f"{base_seed}:{scan_id}:{epoch}".encode(), digest_size=8).digest()
     return int.from_bytes(digest, "little") >> 1
 
 
-def empty_row(path: str, num_points: int, error: str) -> dict:
+def empty_row(path: str, num_points: int, error: str, epoch: int = 0) -> dict:
     """The row of a file that could not be used (same columns and shapes as a good one)."""
     zeros = np.zeros((num_points, 3), np.float32)
     return {
         "scan_id": "",
         "path": path,
+        "epoch": epoch,
         "ok": False,
         "error": error,
         "student_points": zeros,
@@ -136,40 +143,49 @@ def empty_row(path: str, num_points: int, error: str) -> dict:
 
 
 def prepare_row(
-    row: dict, num_points: int, base_seed: int, drop_walls: bool, need_normals: bool, ledger=None
+    path: str,
+    epoch: int,
+    num_points: int,
+    base_seed: int,
+    drop_walls: bool,
+    need_normals: bool,
+    filesystem=None,
+    ledger=None,
 ) -> dict:
-    """Decode one file's bytes and sample the student and teacher views (CPU, in Ray Data).
+    """Read and decode one file and sample its student and teacher views (CPU, in Ray Data).
 
     Args:
-        row: ``{"bytes": file bytes, "path": path}`` from ``read_binary_files(include_paths=True)``.
+        path: the file, inside ``filesystem`` (a local path when it is None).
+        epoch: which pass over the pool this visit belongs to; with ``base_seed`` and the
+            scan id it fixes the views (:func:`scan_seed`), so each epoch sees other FPS
+            subsets (the paper's "invariant transformation" is two independent subsamples).
         num_points: K, the model's input size.
-        base_seed: the job seed; each scan's FPS seeds derive from it and the scan id.
+        base_seed: the job seed.
         drop_walls: True for the unlabelled pool (its walls, if any, must not supervise).
         need_normals: estimate point normals when the file has none (GMF uses them).
+        filesystem: the fsspec filesystem of ``path`` (None: local).
         ledger: a :class:`~omnipq.distributed.ledger.RunLedger` handle that counts bad files.
     """
     from omnipq.data.preprocess import ensure_normals, prepare_views
-    from omnipq.data.store import decode_scan
+    from omnipq.data.store import read_scan
 
-    path = str(row["path"])
+    path = str(path)
     try:
-        scan = decode_scan(bytes(row["bytes"]), path)
+        scan = read_scan(path, filesystem)
         if drop_walls:
             scan = scan.with_(walls=None)
         if need_normals:
             scan = ensure_normals(scan)
-        # A fresh salt per pass makes each epoch see other FPS subsets (the paper's
-        # "invariant transformation" is two independent subsamples).
-        salt = int(np.random.default_rng().integers(1 << 30))
-        student, teacher = prepare_views(scan, num_points, scan_seed(base_seed, scan.scan_id, salt))
-    # Any failure of one file (a bad record, open3d's RuntimeError on degenerate points, a
-    # MemoryError on a huge scan) costs that file only: counted, logged with its path.
+        seed = scan_seed(base_seed, scan.scan_id, epoch)
+        student, teacher = prepare_views(scan, num_points, seed)
+    # Any failure of one file (unreadable, a bad record, open3d's RuntimeError on degenerate
+    # points, a MemoryError on a huge scan) costs that file only: counted, logged with its path.
     except Exception as error:  # noqa: BLE001
         message = str(error) if isinstance(error, ScanError) else f"{type(error).__name__}: {error}"
         log.warning("skipping bad scan %s: %s", path, message)
         if ledger is not None:
             ledger.record_bad.remote(path, message)
-        return empty_row(path, num_points, message)
+        return empty_row(path, num_points, message, epoch)
     walls = np.zeros((MAX_WALLS, WALL_DIM), np.float32)
     num_walls = -1
     if student.walls is not None:
@@ -178,6 +194,7 @@ def prepare_row(
     return {
         "scan_id": scan.scan_id,
         "path": path,
+        "epoch": epoch,
         "ok": True,
         "error": "",
         "student_points": student.points,
@@ -196,15 +213,15 @@ def _normals_or_zeros(normals: np.ndarray | None, num_points: int) -> np.ndarray
 
 
 def prepare_block(batch: dict[str, np.ndarray], num_points: int, **kwargs) -> dict[str, np.ndarray]:
-    """:func:`prepare_row` over one block of files (``batch``: ``bytes`` and ``path``
-    columns of B files), the good rows stacked column by column and the bad ones dropped.
+    """:func:`prepare_row` over one block of visits (``batch``: ``path`` and ``epoch``
+    columns of B visits), the good rows stacked column by column and the bad ones dropped.
 
     One call and one Arrow conversion per block instead of one per row (each row holds four
     (K, 3) arrays). A block of bad files only gives an empty block of the same schema.
     """
     rows = [
-        prepare_row({"bytes": data, "path": path}, num_points, **kwargs)
-        for data, path in zip(batch["bytes"], batch["path"], strict=True)
+        prepare_row(path, int(epoch), num_points, **kwargs)
+        for path, epoch in zip(batch["path"], batch["epoch"], strict=True)
     ]
     good = [row for row in rows if row["ok"]] or [empty_row("", num_points, "")]
     columns = {key: np.stack([row[key] for row in good]) for key in good[0]}
@@ -213,17 +230,24 @@ def prepare_block(batch: dict[str, np.ndarray], num_points: int, **kwargs) -> di
     return columns
 
 
-def epoch_order(paths: Sequence[str], num_passes: int, seed: int) -> list[str]:
+class Visit(NamedTuple):
+    """One file met in one epoch of the run's seeded order."""
+
+    path: str
+    epoch: int
+
+
+def epoch_order(paths: Sequence[str], num_passes: int, seed: int) -> list[Visit]:
     """``num_passes`` seeded permutations of ``paths``, one after the other.
 
     One streamed pass over this list is ``num_passes`` epochs: the pipeline starts once
     (Ray Data worker processes import torch and open3d, and a new pass waits for its first
     read) instead of once per epoch, which on a small pool cost more than the epoch itself.
     """
-    order: list[str] = []
+    order: list[Visit] = []
     for epoch in range(num_passes):
         rng = np.random.default_rng([seed, epoch])
-        order += [paths[i] for i in rng.permutation(len(paths))]
+        order += [Visit(paths[i], epoch) for i in rng.permutation(len(paths))]
     return order
 
 
@@ -249,27 +273,20 @@ def scan_dataset(
 ) -> ray.data.Dataset:
     """A lazy, streamed dataset of preprocessed rows (see the module docstring).
 
-    ``num_passes`` > 1: one pass of the dataset visits every file that many times, each
-    epoch in its own seeded order (:func:`epoch_order`). ``num_passes`` = 1: the files are
-    shuffled per pass at the file level (one file per block), without a global shuffle.
-    ``start`` > 0: the seeded order without its first ``start`` files (a resumed run's
-    data position, :func:`data_start`).
+    One pass of the dataset visits every file ``num_passes`` times, each epoch in its own
+    seeded order (:func:`epoch_order`); iterating the dataset again repeats the same visits.
+    ``start`` > 0: the seeded order without its first ``start`` visits (a resumed run's data
+    position, :func:`data_start`).
     """
-    reader_kwargs = {"filesystem": filesystem} if filesystem is not None else {}
-    seeded = num_passes > 1 or start > 0
-    files = epoch_order(paths, num_passes, base_seed)[start:] if seeded else list(paths)
-    ds = ray.data.read_binary_files(
-        files,
-        include_paths=True,
-        # A new file order on every pass, without the all-to-all barrier of
-        # randomize_block_order (which waits for every read before the first row).
-        shuffle=None if seeded else "files",
-        override_num_blocks=max(1, -(-len(files) // max(1, ray_config.scans_per_block))),
-        num_cpus=ray_config.cpus_per_data_task,
-        **reader_kwargs,
+    visits = epoch_order(paths, num_passes, base_seed)[start:]
+    # The visits themselves are a few bytes each; the files are read inside the preparing
+    # task, so a file's bytes never enter the object store, only its prepared views do.
+    ds = ray.data.from_items(
+        [{"path": v.path, "epoch": v.epoch} for v in visits],
+        override_num_blocks=max(1, -(-len(visits) // max(1, ray_config.scans_per_block))),
     )
-    # A whole block per call (batch_size=None), at the read's CPU share (the default of
-    # 1 CPU would starve a 2-core box), so read and preparation fuse into one task.
+    # A whole block per call (batch_size=None), at a fractional CPU share (the default of
+    # 1 CPU would starve a 2-core box).
     return ds.map_batches(
         prepare_block,
         batch_size=None,
@@ -279,6 +296,7 @@ def scan_dataset(
             "base_seed": base_seed,
             "drop_walls": drop_walls,
             "need_normals": need_normals,
+            "filesystem": filesystem,
             "ledger": ledger,
         },
         num_cpus=ray_config.cpus_per_data_task,
