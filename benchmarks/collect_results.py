@@ -17,6 +17,10 @@ SECTIONS = [
     ("semi", "Semi- and omni-supervised experiments (grid long10: 3000-step pretraining, 5-100 %)"),
     ("long10_analysis", "What the long10 grid shows"),
     ("long10_1000/semi", "The 10 % row over 1000 continuation steps (grid long10_1000, seeds 0-2)"),
+    (
+        "long10_1000_eq10/semi",
+        "The 10 % row over 1000 steps with L_GMF as Eq. (10) (grid long10_1000_eq10, seeds 0-2)",
+    ),
     ("omni_1000/semi", "The omni row over 1000 continuation steps (grid omni_1000, seeds 0-2)"),
     ("priority/semi", "The first grid (priority.toml: 800-step pretraining), superseded"),
     ("semi_analysis", "What the 800-step grid showed"),

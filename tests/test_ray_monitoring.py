@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import re
 import socket
 import urllib.request
+from pathlib import Path
 
 import pytest
 from prometheus_client import CollectorRegistry
@@ -79,3 +81,8 @@ def test_prometheus_sink_serves_what_it_observed():
     assert samples[("omnipq_gmf_latency_seconds_sum", ())] == pytest.approx(0.4)
     assert samples[("omnipq_data_wait_seconds_count", ())] == 2
     assert samples[("omnipq_checkpoint_seconds_sum", ())] == pytest.approx(1.25)
+    # The Grafana dashboard plots the local mode too: each query names the Ray metric and
+    # this sink's, and every local series it names is served.
+    dashboard = (Path(__file__).parents[1] / "cluster" / "grafana_dashboard.json").read_text()
+    plotted = set(re.findall(r"\|(omnipq_[a-z0-9_]*[a-z0-9])", dashboard))
+    assert len(plotted) >= 10 and plotted <= {name for name, _ in samples}
