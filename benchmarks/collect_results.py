@@ -35,6 +35,7 @@ SECTIONS = [
     ("gmf", "Gamma Mixture Filtering: batched fit vs per-quad scipy"),
     ("ray", "Ray service: Data streaming, DDP scaling, GMF pool"),
     ("ray_data", "Ray Data vs the local loop: the full pool (32 scans, 5 pairs)"),
+    ("ray_reader_ab", "Ray Data: the visits reader against the former reader (A/B, same run)"),
     ("ray_train", "Ray Train scaling and the GMF pool: full mode (20 steps), quiet machine"),
     ("ray_split", "Ray Data: direct read vs streaming_split (diagnostic)"),
     ("ray_notes", "Ray service: what changed"),
