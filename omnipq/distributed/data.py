@@ -430,11 +430,13 @@ def step_inputs_from_views(
 
 
 class CyclingShard:
-    """Endless batches of one dataset shard: a new shuffled pass starts when one ends.
+    """Endless batches of one dataset shard: a new pass starts when one ends.
 
     ``passes`` counts completed passes; a pass holds as many epochs of the pool as the run
-    needs (:func:`pool_dataset`). The data position is not kept here: a resumed worker
-    group gets datasets that start where its checkpoint's step left the seeded order
+    needs (:func:`pool_dataset`), so a second pass (the same visits again) only comes after
+    the capped number of epochs (:func:`passes_for_run`). The data position is not kept
+    here: a resumed worker group gets datasets that start where its checkpoint's step left
+    the seeded order
     (``PositionedDataset`` in ``omnipq.distributed.trainer``). All ranks get equal shards
     (``streaming_split(equal=True)``), so every rank starts its next pass at the same step
     and the split's epochs stay in lockstep.
