@@ -436,10 +436,9 @@ class CyclingShard:
     needs (:func:`pool_dataset`), so a second pass (the same visits again) only comes after
     the capped number of epochs (:func:`passes_for_run`). The data position is not kept
     here: a resumed worker group gets datasets that start where its checkpoint's step left
-    the seeded order
-    (``PositionedDataset`` in ``omnipq.distributed.trainer``). All ranks get equal shards
-    (``streaming_split(equal=True)``), so every rank starts its next pass at the same step
-    and the split's epochs stay in lockstep.
+    the seeded order (``PositionedDataset`` in ``omnipq.distributed.trainer``). All ranks
+    get equal shards (``streaming_split(equal=True)``), so every rank starts its next pass
+    at the same step and the split's epochs stay in lockstep.
     """
 
     def __init__(self, shard, batch_size: int, labelled: bool, shuffle_buffer: int = 0):
