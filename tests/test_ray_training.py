@@ -124,9 +124,14 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
     config = smoke_config(workdir, "killed", "train.num_steps=9", "semi.gmf_async=false")
     outcome: dict = {}
     handles: list = []
-    thread = threading.Thread(
-        target=lambda: outcome.update(summary=trainer.run_training(config, False, handles.append))
-    )
+
+    def fit() -> None:
+        try:
+            outcome["summary"] = trainer.run_training(config, False, handles.append)
+        except BaseException as error:  # reported below, in the test's own thread
+            outcome["error"] = error
+
+    thread = threading.Thread(target=fit)
     thread.start()
     while not handles:
         time.sleep(0.1)
@@ -144,6 +149,8 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
     victim = next(w for w in ray.get(ledger.workers.remote()) if w.rank == 1 and w.attempt == 1)
     os.kill(victim.pid, signal.SIGKILL)
     thread.join(timeout=600)
+    assert not thread.is_alive(), "the restarted run did not finish within 600 s of the kill"
+    assert "error" not in outcome, f"the run failed: {outcome.get('error')!r}"
     summary = outcome["summary"]
     assert summary.steps == 9 and summary.gmf_mode == "sync-in-process"
     assert summary.ledger.num_attempts == 2
