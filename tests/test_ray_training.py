@@ -133,8 +133,9 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
 
     thread = threading.Thread(target=fit)
     thread.start()
-    while not handles:
+    while not handles and thread.is_alive():  # a run failing at start must not hang here
         time.sleep(0.1)
+    assert handles, f"the run failed before training: {outcome.get('error')!r}"
     ledger = handles[0]
     # A checkpoint is durable once Train's controller registered it (it polls every 2 s):
     # wait for it in the run's snapshot, and for a step after it, then kill rank 1.
