@@ -25,11 +25,14 @@ Settings:
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import json
 import logging
 import os
 import statistics
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -250,7 +253,7 @@ def cell_overrides(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Pat
     if cell.setting == "pretrain":
         train["num_steps"] = spec.pretrain_steps
     elif spec.pretrain_steps > 0:
-        train["init_checkpoint"] = str(out / cell.pretrain.name / "checkpoint.pt")
+        train["init_checkpoint"] = str(out / cell.pretrain.name / PRETRAIN_WEIGHTS)
     overrides = {
         "run": {"name": cell.name, "out_dir": str(out)},
         "data": data,
@@ -269,14 +272,21 @@ def cell_overrides(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Pat
     return overrides
 
 
+# Where a cell ran and where its start point lay, not what it ran: a finished cell moved into
+# another grid's folder ran the same training (its pretraining is identified by that cell's
+# own config).
+_PLACE_KEYS = {"run", "train.init_checkpoint"}
+
+
 def stale_keys(stored: dict, current: dict, prefix: str = "") -> list[str]:
     """The dotted config keys whose values differ between a finished cell and its spec now.
 
     Keys of only one side are not compared: a field added to the config since the cell ran
-    has a default that keeps the old behaviour. Nor is ``run`` (the cell's name and folder):
-    a finished cell moved into another grid's folder ran the same training."""
+    has a default that keeps the old behaviour. Nor are the ``_PLACE_KEYS``."""
     keys = []
-    for key in sorted(set(stored) & set(current) - ({"run"} if not prefix else set())):
+    for key in sorted(set(stored) & set(current)):
+        if prefix + key in _PLACE_KEYS:
+            continue
         a, b = stored.get(key), current.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             keys += stale_keys(a, b, f"{prefix}{key}.")
@@ -286,11 +296,14 @@ def stale_keys(stored: dict, current: dict, prefix: str = "") -> list[str]:
 
 
 def run_cell(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Path) -> dict:
-    from omnipq.training.local import train_local
+    from omnipq.training.checkpoint import export_weights
+    from omnipq.training.local import CHECKPOINT_NAME, train_local
 
     config = load_config(spec.base_job, cell_overrides(cell, spec, folders, out))
     started = time.time()
     summary = train_local(config, resume=True)
+    if cell.setting == "pretrain":
+        export_weights(out / cell.name / CHECKPOINT_NAME, out / cell.name / PRETRAIN_WEIGHTS)
     result = {
         "cell": cell.name,
         "setting": cell.setting,
@@ -300,6 +313,9 @@ def run_cell(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Path) -> 
         "seed": cell.seed,
         "config": config_to_dict(config),
         "summary": summary,
+        "environment": run_environment(
+            (config.data.train, config.data.unlabelled, config.data.val)
+        ),
         "wall_seconds": time.time() - started,
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
@@ -313,6 +329,72 @@ def run_cell(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Path) -> 
 
 
 STUDENT_EVAL = "student_eval.json"
+# A finished pretraining's weights, kept (and committed) beside its result: its continuations
+# start from them. Its checkpoint.pt (3x the size, with the optimizer state) is not kept.
+PRETRAIN_WEIGHTS = "weights.pt"
+
+
+def pretrain_weights_ready(folder: Path) -> bool:
+    """Whether the finished pretraining in ``folder`` can start its continuations: its
+    weights are there, or are exported now from its checkpoint (a grid of an older omnipq).
+
+    Without either (a fresh clone of a grid whose pretraining ran before weights were kept)
+    the continuations cannot start on the same weights: say so, never start them from
+    another pretraining."""
+    from omnipq.training.checkpoint import export_weights
+    from omnipq.training.local import CHECKPOINT_NAME
+
+    if (folder / PRETRAIN_WEIGHTS).exists():
+        return True
+    if (folder / CHECKPOINT_NAME).exists():
+        export_weights(folder / CHECKPOINT_NAME, folder / PRETRAIN_WEIGHTS)
+        log.info("exported the weights of %s to %s", folder.name, PRETRAIN_WEIGHTS)
+        return True
+    log.error(
+        "%s: finished, but neither %s nor %s is here: its continuations cannot start from "
+        "the weights it was scored with. To run them from a new pretraining, move the folder "
+        "away (and the continuations already run from the old one, which no longer pair).",
+        folder,
+        PRETRAIN_WEIGHTS,
+        CHECKPOINT_NAME,
+    )
+    return False
+
+
+@functools.cache
+def folder_digest(folder: str) -> str:
+    """sha256 of a dataset folder's scan files (names and bytes, in name order)."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(folder).glob("*.npz")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def run_environment(data_folders: Iterable[str]) -> dict:
+    """What a cell ran on: library versions, the CPU and the vector kernels torch picked on
+    it, and digests of the datasets it read. A rerun on the same environment repeats the
+    cell bit for bit; on another CPU or torch the float rounding differs, and 3000 steps
+    turn that into another (equally valid) training: this record tells the two apart."""
+    import platform
+
+    import numpy
+    import torch
+
+    cpu = platform.processor()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": numpy.__version__,
+        "cpu": cpu,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "data_sha256": {folder: folder_digest(folder) for folder in data_folders if folder},
+    }
 
 
 def evaluate_student(cell_dir: Path) -> dict | None:
@@ -748,6 +830,9 @@ def run_experiment(args) -> int:
             if cell.setting != "pretrain" and spec.pretrain_steps > 0:
                 if not (out / cell.pretrain.name / "result.json").exists():
                     log.info("skip %s (its pretrain cell is not finished)", cell.name)
+                    continue
+                if not pretrain_weights_ready(out / cell.pretrain.name):
+                    log.info("skip %s (its pretrained weights are missing)", cell.name)
                     continue
             with cell_lock(out / cell.name) as acquired:
                 if not acquired:

@@ -164,3 +164,28 @@ def test_initialize_from_checkpoint_copies_student_into_student_and_teacher(tmp_
     assert semi.step == 0  # a new run: fresh optimizer and schedule
     with pytest.raises(CheckpointError, match="d_model"):
         initialize_from_checkpoint(path, build_train_state(tiny_config("qmt", d_model=16), "cpu"))
+
+
+def test_exported_weights_start_and_score_a_run_like_the_checkpoint_but_cannot_resume(tmp_path):
+    from omnipq.training.checkpoint import export_weights, initialize_from_checkpoint
+
+    supervised = build_train_state(tiny_config("supervised"), "cpu")
+    _perturb(supervised)
+    checkpoint, weights = tmp_path / "checkpoint.pt", tmp_path / "weights.pt"
+    save_checkpoint(checkpoint, supervised)
+    export_weights(checkpoint, weights)
+    assert weights.stat().st_size < 0.6 * checkpoint.stat().st_size  # no Adam moments
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt", "weights.pt"]
+    from_checkpoint = build_train_state(tiny_config("qmt_gmf"), "cpu")
+    from_weights = build_train_state(tiny_config("qmt_gmf"), "cpu")
+    initialize_from_checkpoint(checkpoint, from_checkpoint)
+    initialize_from_checkpoint(weights, from_weights)
+    for a, b in (
+        (from_checkpoint.student_module, from_weights.student_module),
+        (from_checkpoint.teacher, from_weights.teacher),
+    ):
+        _assert_state_dicts_equal(a.state_dict(), b.state_dict())
+    model, _ = load_model_for_inference(weights, "cpu")
+    _assert_state_dicts_equal(model.state_dict(), supervised.student_module.state_dict())
+    with pytest.raises(CheckpointError, match="weights.pt: holds weights only"):
+        load_checkpoint(weights, build_train_state(tiny_config("supervised"), "cpu"))

@@ -43,7 +43,7 @@ def test_overrides_select_data_and_start_point(tmp_path):
     folders = dataset_folders(spec)
     semi = cell_overrides(Cell("semi", "qmt_gmf", 0.1, 2), spec, folders, tmp_path)
     assert semi["data"]["labelled_fraction"] == 0.1 and semi["data"]["unlabelled"] == ""
-    assert semi["train"]["init_checkpoint"].endswith("pretrain-supervised-p0.1-s2/checkpoint.pt")
+    assert semi["train"]["init_checkpoint"].endswith("pretrain-supervised-p0.1-s2/weights.pt")
     omni = cell_overrides(Cell("omni", "qmt_gmf", 1.0, 0), spec, folders, tmp_path)
     assert omni["data"]["unlabelled"] == folders["arkit_train"]
     assert omni["data"]["val"] == folders["arkit_val"]
@@ -85,6 +85,9 @@ def test_stale_keys_names_changed_values_only():
     # Where and under what name a cell ran is not what it ran.
     moved = {**stored, "run": {"out_dir": "elsewhere/cells"}}
     assert stale_keys(moved, {**stored, "run": {"out_dir": "here/cells"}}) == []
+    start = {**stored, "train": {"init_checkpoint": "elsewhere/p/checkpoint.pt", "seed": 1}}
+    here = {**stored, "train": {"init_checkpoint": "here/p/weights.pt", "seed": 2}}
+    assert stale_keys(start, here) == ["train.seed"]
 
 
 def test_only_keeps_the_pretrain_cells_it_needs():
@@ -92,6 +95,31 @@ def test_only_keeps_the_pretrain_cells_it_needs():
     cells = selected_cells(spec, "omni-")
     assert {c.setting for c in cells} == {"omni", "pretrain"}
     assert all(c.fraction == 1.0 for c in cells)
+
+
+def test_a_finished_pretraining_starts_its_continuations_only_from_its_own_weights(
+    tmp_path, caplog
+):
+    from omnipq.config import JobConfig, ModelConfig, model_preset
+    from omnipq.experiments import PRETRAIN_WEIGHTS, pretrain_weights_ready
+    from omnipq.training.checkpoint import load_model_for_inference, save_checkpoint
+    from omnipq.training.state import build_train_state
+
+    config = JobConfig(model=ModelConfig(preset="tiny", **model_preset("tiny")))
+    state = build_train_state(config, "cpu")
+    old_grid = tmp_path / "pretrain-supervised-p0.1-s0"  # checkpoint only: an older omnipq
+    save_checkpoint(old_grid / "checkpoint.pt", state)
+    assert pretrain_weights_ready(old_grid)
+    model, _ = load_model_for_inference(old_grid / PRETRAIN_WEIGHTS)
+    for key, value in state.student_module.state_dict().items():
+        assert (model.state_dict()[key] == value).all(), key
+    fresh_clone = tmp_path / "pretrain-supervised-p0.1-s1"  # results only, no weights
+    fresh_clone.mkdir()
+    (fresh_clone / "result.json").write_text("{}")
+    with caplog.at_level("ERROR", logger="omnipq.experiments"):
+        assert not pretrain_weights_ready(fresh_clone)
+    assert str(fresh_clone) in caplog.text and "neither weights.pt nor checkpoint.pt" in caplog.text
+    assert sorted(p.name for p in fresh_clone.iterdir()) == ["result.json"]
 
 
 def test_lock_is_exclusive(tmp_path):
@@ -292,6 +320,23 @@ def test_smoke_grid_runs_and_resumes(tmp_path, monkeypatch, caplog):
     assert run_experiment(args) == 0
     results = sorted((tmp_path / "cells").glob("*/result.json"))
     assert len(results) == len(grid_cells(load_grid(grid)))
+    records = {p.parent.name: json.loads(p.read_text()) for p in results}
+    for name, record in records.items():
+        assert (tmp_path / "cells" / name / "weights.pt").exists() == name.startswith("pretrain")
+        digests = record["environment"]["data_sha256"]
+        assert set(digests) == {
+            v
+            for k, v in record["config"]["data"].items()
+            if k in ("train", "unlabelled", "val") and v
+        }
+    # One folder, one digest in every cell; the two domains' validation sets differ.
+    val = {
+        d
+        for r in records.values()
+        for f, d in r["environment"]["data_sha256"].items()
+        if "val" in f
+    }
+    assert len(val) == 2
     stamps = [p.stat().st_mtime for p in results]
     assert run_experiment(args) == 0  # finished cells are skipped
     assert [p.stat().st_mtime for p in results] == stamps

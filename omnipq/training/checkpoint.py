@@ -34,7 +34,6 @@ def save_checkpoint(path: str | Path, state: TrainState, extra: dict | None = No
     ``os.replace``d over ``path``: a crash mid-write leaves the previous file intact.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT,
         "step": int(state.step),
@@ -46,6 +45,25 @@ def save_checkpoint(path: str | Path, state: TrainState, extra: dict | None = No
         "config": config_to_dict(state.config),
         "extra": dict(extra or {}),
     }
+    _write_atomically(path, payload)
+
+
+def export_weights(checkpoint: str | Path, path: str | Path) -> None:
+    """Write the weights of ``checkpoint`` (student, teacher, config, step) without the
+    optimizer, schedule and RNG state, atomically: a third of the size, enough to start a
+    run from (``train.init_checkpoint``) or to evaluate, not to resume one.
+
+    The experiment grid keeps this beside each finished pretraining, so its continuations
+    can start on a machine that has only the committed results (checkpoints are not kept).
+    """
+    payload = read_checkpoint(checkpoint)
+    weights = {key: payload[key] for key in ("format", "step", "student", "teacher", "config")}
+    weights["weights_only"] = True
+    _write_atomically(Path(path), weights)
+
+
+def _write_atomically(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
@@ -120,6 +138,12 @@ def load_checkpoint(path: str | Path, state: TrainState) -> dict:
     path = Path(path)
     device = next(state.student_module.parameters()).device
     payload = read_checkpoint(path, map_location=device)
+    if payload.get("weights_only"):
+        raise CheckpointError(
+            path,
+            "holds weights only (no optimizer, schedule or RNG state): it can start a run "
+            "(train.init_checkpoint) or be evaluated, not resume one",
+        )
     current = config_to_dict(state.config)
     stored = payload.get("config", {})
     diffs = _config_differences({"model": stored.get("model", {})}, {"model": current["model"]})
