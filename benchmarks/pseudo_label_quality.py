@@ -139,7 +139,8 @@ def main() -> int:
           "nearest each teacher quad; medians unless said")  # fmt: skip
     print()
     print(
-        "| quad | valid | worst corner (m) | within 0.4 m | corner below y_T's | Eq. (1) d, mean "
+        "| quad | valid | worst corner (m) | within 0.4 m | corner below y_T's "
+        "| Eq. (1) d, mean / median "
         "| across | along | z | width (signed) | height (signed) |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -154,7 +155,7 @@ def main() -> int:
         med = lambda x: float(np.median(x))  # noqa: E731
         print(
             f"| {name} | {valid} | {med(e.corner):.3f} | {within:.0f} % | {share} | "
-            f"{np.mean(e.eq1):.3f} | {med(e.across):.3f} | {med(e.along):.3f} | "
+            f"{np.mean(e.eq1):.3f} / {med(e.eq1):.3f} | {med(e.across):.3f} | {med(e.along):.3f} | "
             f"{med(e.z):.3f} | {med(e.width):+.3f} | {med(e.height):+.3f} |"
         )
     return 0
