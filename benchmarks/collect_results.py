@@ -16,6 +16,10 @@ HERE = Path(__file__).resolve().parent
 SECTIONS = [
     ("semi", "Semi- and omni-supervised experiments (grid long10: 3000-step pretraining, 5-100 %)"),
     ("long10_analysis", "What the long10 grid shows"),
+    (
+        "pseudo_label_quality",
+        "GMF pseudo-labels against the hidden GT walls of the unlabelled pool",
+    ),
     ("long10_1000/semi", "The 10 % row over 1000 continuation steps (grid long10_1000, seeds 0-2)"),
     (
         "long10_1000_eq10/semi",
