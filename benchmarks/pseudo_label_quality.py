@@ -35,8 +35,6 @@ from omnipq.semi.refiner import refine_request
 from omnipq.training.checkpoint import load_model_for_inference
 from omnipq.training.step import request_refits
 
-TOLERANCE = 0.4  # m, the metric's corner tolerance
-
 
 def refit_rules(semi: SemiConfig) -> dict[str, SemiConfig]:
     """The pseudo-label rules compared: the job's own (the paper's mixture filter and
@@ -137,9 +135,10 @@ def main() -> int:
     print(f"checkpoint `{args.checkpoint}` ({args.weights}); {len(pool)} unlabelled scans x "
           f"{args.views} views; {picked} teacher quads picked; errors against the GT wall "
           "nearest each teacher quad; medians unless said")  # fmt: skip
+    tolerance = config.eval.corner_tolerance  # the metric's test, all four corners within it
     print()
     print(
-        "| quad | valid | worst corner (m) | within 0.4 m | corner below y_T's "
+        f"| quad | valid | worst corner (m) | within {tolerance:g} m | corner below y_T's "
         "| Eq. (1) d, mean / median "
         "| across | along | z | width (signed) | height (signed) |"
     )
@@ -151,7 +150,7 @@ def main() -> int:
             continue
         valid = f"{n}" if name not in invalid else f"{n} (+{invalid[name]} invalid)"
         share = f"{100 * closer[name] / n:.0f} %" if name in closer else "-"
-        within = 100 * np.mean(np.asarray(e.corner) <= TOLERANCE)
+        within = 100 * np.mean(np.asarray(e.corner) <= tolerance)
         med = lambda x: float(np.median(x))  # noqa: E731
         print(
             f"| {name} | {valid} | {med(e.corner):.3f} | {within:.0f} % | {share} | "
