@@ -5,8 +5,9 @@ and L_GMF (Eq. 10) pulls the student towards y_TR. That can only help if y_TR is
 the real wall than y_T. The synthetic unlabelled scans keep their GT walls (training never
 reads them), so this measures it: for ``--num-scans`` scans of the unlabelled pool (the
 sorted ids after the first int(N * fraction)), ``--views`` FPS views each, the teacher
-picks one quad above the score threshold as the train step does (``request_refits``), and
-every refit rule below refits that same quad on the same points. Each quad is scored
+picks one quad above the score threshold as the train step does (``request_refits``, with
+the job's ``semi.gmf_pick`` rule or ``--pick``), and every refit rule below refits that same
+quad on the same points. Each quad is scored
 against the GT wall nearest the teacher quad (worst-corner distance, the metric's
 quantity; Eq. (1)'s quad distance) and split into its errors across the wall (along the
 GT normal), along it, in z, and of width and height.
@@ -30,6 +31,7 @@ from omnipq.data.preprocess import ensure_normals, sample_scan
 from omnipq.data.store import read_folder
 from omnipq.evaluation.metric import corner_distance_matrix
 from omnipq.geometry.quads import normalize_horizontal
+from omnipq.semi.gmf import QUAD_PICK_RULES
 from omnipq.semi.qmt import quad_distance
 from omnipq.semi.refiner import refine_request
 from omnipq.training.checkpoint import load_model_for_inference
@@ -93,11 +95,15 @@ def main() -> int:
     parser.add_argument("--views", type=int, default=2, help="FPS views per scan")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
+        "--pick", choices=QUAD_PICK_RULES, help="quad pick rule (default: the job's gmf_pick)"
+    )
+    parser.add_argument(
         "--weights", default="teacher", choices=("teacher", "student"), help="which to score"
     )
     args = parser.parse_args()
 
     teacher, config = load_model_for_inference(args.checkpoint, "cpu", args.weights)
+    pick = args.pick or config.semi.gmf_pick
     scans = sorted(read_folder(args.folder).scans, key=lambda s: s.scan_id)
     pool = scans[int(len(scans) * args.fraction) :][: args.num_scans]
     rng = np.random.default_rng(args.seed)
@@ -114,7 +120,7 @@ def main() -> int:
             batch = collate_scans([view])
             with torch.no_grad():
                 pred = teacher(batch.points).final
-            requests = request_refits(pred, batch, 0, config.semi.gmf_min_score, rng)
+            requests = request_refits(pred, batch, 0, config.semi.gmf_min_score, rng, pick)
             if not requests:
                 continue
             (request,) = requests
@@ -133,7 +139,7 @@ def main() -> int:
                 closer[name] += errors[name].corner[-1] < base
 
     print(f"checkpoint `{args.checkpoint}` ({args.weights}); {len(pool)} unlabelled scans x "
-          f"{args.views} views; {picked} teacher quads picked; errors against the GT wall "
+          f"{args.views} views; {picked} teacher quads picked ({pick}); errors against the GT wall "
           "nearest each teacher quad; medians unless said")  # fmt: skip
     tolerance = config.eval.corner_tolerance  # the metric's test, all four corners within it
     print()

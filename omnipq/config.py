@@ -219,6 +219,9 @@ class SemiConfig:
     gmf_filter: str = "mixture"  # mixture | fixed (the epsilon_D ablation, Table 5)
     gmf_epsilon: float = 0.2
     gmf_min_score: float = 0.1
+    # Which teacher quad of a scene is refitted: uniform | weighted | best
+    # (semi.gmf.select_quad_to_refine; the paper does not say, uniform is the released rule).
+    gmf_pick: str = "uniform"
     gmf_num_candidates: int = 10000
     gmf_min_points: int = 300
     gmf_num_size_samples: int = 16  # K_s
@@ -460,6 +463,10 @@ def validate_config(config: JobConfig) -> None:
     if config.semi.gmf_size_rule not in ("quantile", "extent"):
         raise ConfigError(
             f"semi.gmf_size_rule: {config.semi.gmf_size_rule!r} is not 'quantile' or 'extent'"
+        )
+    if config.semi.gmf_pick not in ("uniform", "weighted", "best"):
+        raise ConfigError(
+            f"semi.gmf_pick: {config.semi.gmf_pick!r} is not uniform, weighted or best"
         )
     if config.semi.gmf_refit_steps < 1 or config.semi.gmf_reach < 0:
         raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")

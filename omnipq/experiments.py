@@ -56,6 +56,20 @@ ABLATIONS = {
         "qmt_gmf",
         {"semi": {"gmf_size_rule": "extent", "gmf_refit_steps": 3, "gmf_reach": 0.5}},
     ),
+    # Not in the paper: qmt_gmf_grow refitting the teacher's best quad of each scene instead
+    # of a uniform draw above the score threshold (semi.gmf_pick; the paper does not say
+    # which quad; benchmarks/pseudo_label_quality.py --pick measures both picks).
+    "qmt_gmf_grow_best": (
+        "qmt_gmf",
+        {
+            "semi": {
+                "gmf_size_rule": "extent",
+                "gmf_refit_steps": 3,
+                "gmf_reach": 0.5,
+                "gmf_pick": "best",
+            }
+        },
+    ),
     # Not in the paper: QMT + GMF with 10x the paper's weights (0.5 and 5e-3); at the paper's
     # weights the two terms carry ~1.2 % and ~0.13 % of the loss here
     # (benchmarks/loss_shares.py on the long10 cells).

@@ -45,6 +45,8 @@ def test_wrong_type_is_an_error_naming_the_key():
         config_from_dict({"train": {"num_steps": "many"}})
     with pytest.raises(ConfigError, match="semi.method"):
         config_from_dict({"semi": {"method": "magic"}})
+    with pytest.raises(ConfigError, match="semi.gmf_pick"):
+        config_from_dict({"semi": {"gmf_pick": "top"}})
 
 
 def test_round_trip_through_plain_values():

@@ -403,6 +403,25 @@ def test_select_quad_to_refine():
     assert select_quad_to_refine(torch.tensor([0.01, 0.1]), 0.1) is None
 
 
+def test_quad_pick_rules_draw_from_the_quads_above_the_threshold_as_they_say():
+    scores = torch.tensor([0.05, 0.2, 0.02, 0.6, 0.1, 0.2])
+    above = np.array([1, 3, 5])
+    assert select_quad_to_refine(scores, 0.1, rule="best") == 3
+    assert select_quad_to_refine(torch.tensor([0.01, 0.1]), 0.1, rule="weighted") is None
+    n = 6000
+    for rule, expected in (("uniform", np.full(3, 1 / 3)), ("weighted", np.array([0.2, 0.6, 0.2]))):
+        g = torch.Generator().manual_seed(1)
+        picks = np.array([select_quad_to_refine(scores, 0.1, g, rule) for _ in range(n)])
+        assert set(picks) == set(above)
+        counts = np.array([(picks == q).sum() for q in above])
+        # Pearson's chi-square against the rule's own probabilities: 2 degrees of freedom,
+        # p = 1e-4 at 18.4.
+        chi2 = float(((counts - n * expected) ** 2 / (n * expected)).sum())
+        assert chi2 < 18.4, (rule, counts)
+    with pytest.raises(ValueError, match="pick rule"):
+        select_quad_to_refine(scores, 0.1, rule="top")
+
+
 def test_refiner_protocol_and_bank():
     rng = np.random.default_rng(10)
     points, normals = _room_points(rng, 1500, 2000)

@@ -721,22 +721,39 @@ def refine_walls_iteratively(
     return Refinement(quads, valid, num_kept, threshold)
 
 
+QUAD_PICK_RULES = ("uniform", "weighted", "best")
+
+
 def select_quad_to_refine(
-    quadness: torch.Tensor, min_score: float = 0.1, generator: torch.Generator | None = None
+    quadness: torch.Tensor,
+    min_score: float = 0.1,
+    generator: torch.Generator | None = None,
+    rule: str = "uniform",
 ) -> int | None:
     """One teacher quad per scene to refine (Sec. III-B, "due to tractability concerns").
 
-    Uniformly at random among the quads with quadness > ``min_score`` (the released rule), so
-    over training every confident wall of a scene gets pseudo-labels, not only the best one.
+    The paper does not say which. ``uniform`` (the released rule): uniformly at random among
+    the quads with quadness > ``min_score``, so over training every confident wall of a scene
+    gets pseudo-labels, not only the best one. ``weighted``: at random with probability
+    proportional to quadness among the same quads. ``best``: the highest-scoring one.
 
     Args:
         quadness: (Q,) teacher scores.
         generator: CPU generator for the draw (None: the global RNG).
+        rule: one of QUAD_PICK_RULES.
     Returns:
         The quad index, or None when no quad clears ``min_score``.
     """
-    candidates = torch.nonzero(quadness.detach() > min_score).flatten().cpu()
+    if rule not in QUAD_PICK_RULES:
+        raise ValueError(f"quad pick rule {rule!r} is not one of {QUAD_PICK_RULES}")
+    scores = quadness.detach().cpu()
+    candidates = torch.nonzero(scores > min_score).flatten()
     if candidates.numel() == 0:
         return None
-    pick = torch.randint(candidates.numel(), (1,), generator=generator)
+    if rule == "best":
+        return int(candidates[torch.argmax(scores[candidates])].item())
+    if rule == "weighted":
+        pick = torch.multinomial(scores[candidates].double(), 1, generator=generator)
+    else:
+        pick = torch.randint(candidates.numel(), (1,), generator=generator)
     return int(candidates[pick].item())

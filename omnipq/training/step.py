@@ -66,6 +66,7 @@ def request_refits(
     teacher_step: int,
     min_score: float,
     rng: np.random.Generator,
+    pick: str = "uniform",
 ) -> list[RefineRequest]:
     """One RefineRequest per unlabelled scene whose teacher has a quad above ``min_score``.
 
@@ -83,7 +84,7 @@ def request_refits(
     generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
     requests = []
     for b in np.flatnonzero(~teacher_view.labelled.cpu().numpy()):
-        q = select_quad_to_refine(quadness[b].cpu(), min_score, generator)
+        q = select_quad_to_refine(quadness[b].cpu(), min_score, generator, pick)
         if q is None:
             continue
         requests.append(
@@ -232,7 +233,7 @@ def train_step(
             if refiner is None or bank is None:
                 raise ValueError(f"semi.method = {method!r} needs a pseudo-label refiner and bank")
             requests = request_refits(
-                teacher_raw, teacher_view, state.step, semi.gmf_min_score, rng
+                teacher_raw, teacher_view, state.step, semi.gmf_min_score, rng, semi.gmf_pick
             )
             results, missed = collect_refits(refiner, requests, semi.gmf_async)
             bank.update(results)
