@@ -345,6 +345,37 @@ def test_synchronous_gmf_gives_no_pseudo_label_when_this_steps_refit_fails():
     assert metrics.gmf > 0.0
 
 
+class _RecordingRefiner(InProcessRefiner):
+    """Keeps what the step submits and refits nothing (the asynchronous mode polls)."""
+
+    def submit(self, requests):
+        self.requests = list(requests)
+        return len(requests)
+
+
+def test_the_step_refits_each_scenes_best_quad_when_told_to():
+    base = tiny_config("gmf")
+    # min_score 0: every quad is a candidate, so a uniform draw would rarely be the best one
+    semi = replace(base.semi, gmf_async=True, gmf_pick="best", gmf_min_score=0.0)
+    config = replace(base, semi=semi)
+    state = build_train_state(config, "cpu")
+    inputs = stream_for(config, *rooms()).batch_at(0)
+    view = inputs.teacher_view
+    state.teacher.eval()
+    with torch.no_grad():
+        teacher = state.teacher(view.points).final
+    quads = torch.cat([teacher.center, teacher.normal, teacher.size], dim=-1)  # (B, Q, 8)
+    refiner = _RecordingRefiner(config.semi)
+    train_step(state, inputs, config, refiner, PseudoLabelBank(), step_generator(0, 0))
+    unlabelled = np.flatnonzero(~view.labelled.numpy())
+    assert [r.scan_id for r in refiner.requests] == [view.scan_ids[b] for b in unlabelled]
+    for b, request in zip(unlabelled, refiner.requests, strict=True):
+        # which of the scene's teacher quads was submitted
+        q = int(torch.argmin((quads[b] - torch.as_tensor(request.quad)).abs().sum(-1)))
+        assert np.allclose(request.quad, quads[b, q].numpy(), atol=1e-6)
+        assert q == int(torch.argmax(teacher.quadness[b]))
+
+
 def test_gmf_without_normals_is_a_clear_error():
     config = tiny_config("gmf")
     state = build_train_state(config, "cpu")
