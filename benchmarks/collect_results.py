@@ -20,6 +20,10 @@ SECTIONS = [
         "pseudo_label_quality",
         "GMF pseudo-labels against the hidden GT walls of the unlabelled pool",
     ),
+    (
+        "long10_pick/semi",
+        "Which quad GMF refits: qmt_gmf_grow against qmt_gmf_grow_best (grid long10_pick)",
+    ),
     ("long10_1000/semi", "The 10 % row over 1000 continuation steps (grid long10_1000, seeds 0-2)"),
     (
         "long10_1000_eq10/semi",

@@ -72,6 +72,7 @@ def request_refits(
 
     The quad is in the scan's own frame (the untransformed teacher view), with the
     teacher view's points and normals, so the refit does not depend on this step's T.
+    ``pick`` is the rule that chooses it (``semi.gmf_pick``, select_quad_to_refine).
     """
     if teacher_view.normals is None:
         raise ValueError(
