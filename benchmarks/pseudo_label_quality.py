@@ -25,13 +25,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from omnipq.config import SemiConfig
+from omnipq.config import QUAD_PICK_RULES, SemiConfig
 from omnipq.data.batch import collate_scans
 from omnipq.data.preprocess import ensure_normals, sample_scan
 from omnipq.data.store import read_folder
 from omnipq.evaluation.metric import corner_distance_matrix
 from omnipq.geometry.quads import normalize_horizontal
-from omnipq.semi.gmf import QUAD_PICK_RULES
 from omnipq.semi.qmt import quad_distance
 from omnipq.semi.refiner import refine_request
 from omnipq.training.checkpoint import load_model_for_inference

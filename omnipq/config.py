@@ -204,6 +204,10 @@ def uses_gmf(method: str) -> bool:
     return method in ("gmf", "qmt_gmf")
 
 
+# semi.gmf_pick's values (semi.gmf.select_quad_to_refine).
+QUAD_PICK_RULES = ("uniform", "weighted", "best")
+
+
 @dataclass(frozen=True)
 class SemiConfig:
     """Quad Mean Teacher (Sec. III-A) and Gamma Mixture Filtering (Sec. III-B)."""
@@ -464,9 +468,9 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError(
             f"semi.gmf_size_rule: {config.semi.gmf_size_rule!r} is not 'quantile' or 'extent'"
         )
-    if config.semi.gmf_pick not in ("uniform", "weighted", "best"):
+    if config.semi.gmf_pick not in QUAD_PICK_RULES:
         raise ConfigError(
-            f"semi.gmf_pick: {config.semi.gmf_pick!r} is not uniform, weighted or best"
+            f"semi.gmf_pick: {config.semi.gmf_pick!r} is not one of {', '.join(QUAD_PICK_RULES)}"
         )
     if config.semi.gmf_refit_steps < 1 or config.semi.gmf_reach < 0:
         raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")

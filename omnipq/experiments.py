@@ -44,6 +44,8 @@ log = logging.getLogger(__name__)
 
 METHODS = ("supervised", "qmt", "gmf", "qmt_gmf")
 NO_AUGMENT = {"flip": False, "rotate": False, "scale": False}
+# The test-time refit as the pseudo-label: extent rule, three steps on the quad grown by 0.5 m.
+GROWN_REFIT = {"gmf_size_rule": "extent", "gmf_refit_steps": 3, "gmf_reach": 0.5}
 ABLATIONS = {
     # name: (method, overrides) -- Tables 3-5 of the paper
     "mt_plain": ("qmt", {"semi": {"qmt_plain": True}}),
@@ -52,24 +54,11 @@ ABLATIONS = {
     "gmf_extent": ("gmf", {"semi": {"gmf_size_rule": "extent"}}),
     # Not in the paper: QMT + GMF with the test-time refit as the pseudo-label (extent rule,
     # three steps on the quad grown by 0.5 m), which can grow a teacher quad to its wall.
-    "qmt_gmf_grow": (
-        "qmt_gmf",
-        {"semi": {"gmf_size_rule": "extent", "gmf_refit_steps": 3, "gmf_reach": 0.5}},
-    ),
+    "qmt_gmf_grow": ("qmt_gmf", {"semi": GROWN_REFIT}),
     # Not in the paper: qmt_gmf_grow refitting the teacher's best quad of each scene instead
     # of a uniform draw above the score threshold (semi.gmf_pick; the paper does not say
     # which quad; benchmarks/pseudo_label_quality.py --pick measures both picks).
-    "qmt_gmf_grow_best": (
-        "qmt_gmf",
-        {
-            "semi": {
-                "gmf_size_rule": "extent",
-                "gmf_refit_steps": 3,
-                "gmf_reach": 0.5,
-                "gmf_pick": "best",
-            }
-        },
-    ),
+    "qmt_gmf_grow_best": ("qmt_gmf", {"semi": {**GROWN_REFIT, "gmf_pick": "best"}}),
     # Not in the paper: QMT + GMF with 10x the paper's weights (0.5 and 5e-3); at the paper's
     # weights the two terms carry ~1.2 % and ~0.13 % of the loss here
     # (benchmarks/loss_shares.py on the long10 cells).

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import torch
 
-from omnipq.config import SemiConfig
+from omnipq.config import QUAD_PICK_RULES, SemiConfig
 
 # Values are clamped here before logs: a metric of exactly 0 has no gamma log-density.
 VALUE_EPS = 1e-6
@@ -719,9 +719,6 @@ def refine_walls_iteratively(
         threshold = torch.where(step.valid, step.threshold, threshold)
         valid |= step.valid
     return Refinement(quads, valid, num_kept, threshold)
-
-
-QUAD_PICK_RULES = ("uniform", "weighted", "best")
 
 
 def select_quad_to_refine(
