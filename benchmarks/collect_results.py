@@ -30,6 +30,10 @@ SECTIONS = [
         "The 10 % row over 1000 steps with L_GMF as Eq. (10) (grid long10_1000_eq10, seeds 0-2)",
     ),
     ("omni_1000/semi", "The omni row over 1000 continuation steps (grid omni_1000, seeds 0-2)"),
+    (
+        "omni_1000_eq10/semi",
+        "The omni row over 1000 steps with L_GMF as Eq. (10) (grid omni_1000_eq10, seeds 0-2)",
+    ),
     ("priority/semi", "The first grid (priority.toml: 800-step pretraining), superseded"),
     ("semi_analysis", "What the 800-step grid showed"),
     ("semi_followups", "Semi/omni follow-ups: omni continuation at a small LR, GMF extent rule"),

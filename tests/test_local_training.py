@@ -21,7 +21,7 @@ from omnipq.config import EvalConfig, JobConfig, config_to_dict, load_config, pa
 from omnipq.data.store import read_folder, write_scan
 from omnipq.evaluation.predictions import read_predictions, score_predictions
 from omnipq.training.checkpoint import load_model_for_inference
-from omnipq.training.data import load_local_data, split_labelled
+from omnipq.training.data import StepInputStream, load_local_data, split_labelled
 from omnipq.training.local import run_train, train_local
 from omnipq.training.predict import evaluate_model, predict_scan, run_eval, run_predict
 
@@ -89,6 +89,41 @@ def test_fully_labelled_split_feeds_the_teacher_its_labelled_scans(dataset, tmp_
     assert [s.scan_id for s in data.unlabelled] == ids
     assert all(s.walls is not None for s in data.labelled)
     assert all(s.walls is None and s.normals is not None for s in data.unlabelled)
+
+
+def test_gmf_runs_on_scans_stored_without_normals(tmp_path):
+    # Real scans converted without --normals: the loader estimates the unlabelled scans'
+    # normals (GMF reads them) and leaves the labelled scans without; the step's batches
+    # must keep the estimated ones rather than drop the whole batch's to None.
+    rng = np.random.default_rng(3)
+    for i in range(4):
+        write_scan(replace(box_room(rng, f"room{i:02d}"), normals=None), str(tmp_path / "train"))
+    config = job({"train": tmp_path / "train", "val": tmp_path / "train"}, tmp_path, "gmf")
+    config = replace(config, train=replace(config.train, num_steps=2, checkpoint_every=0))
+    data = load_local_data(config)
+    assert all(s.normals is None for s in data.labelled)
+    expected = {s.scan_id: s for s in data.unlabelled}
+    assert all(s.normals is not None for s in expected.values())
+
+    stream = StepInputStream.from_config(data, config, prefetch=False)
+    teacher = stream.batch_at(0).teacher_view
+    assert teacher.normals is not None
+    for row, scan_id in enumerate(teacher.scan_ids):
+        normals = teacher.normals[row].numpy()
+        if teacher.labelled[row]:
+            assert not normals.any()
+            continue
+        # Each teacher point's normal is the estimated normal of that point of the scan.
+        scan = expected[scan_id]
+        index = {tuple(p): k for k, p in enumerate(scan.points)}
+        rows = [index[tuple(p)] for p in teacher.points[row].numpy()]
+        np.testing.assert_array_equal(normals, scan.normals[rows])
+    assert not teacher.labelled.all() and teacher.labelled.any()
+
+    summary = train_local(config, resume=False, progress=False)
+    assert summary["steps"] == 2
+    lines = [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert sum(x.get("pseudo_labels_requested", 0) for x in lines if x["kind"] == "train") > 0
 
 
 def test_parse_overrides_reads_toml_literals():

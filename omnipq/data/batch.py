@@ -75,3 +75,36 @@ def collate_scans(scans: list[Scan]) -> Batch:
         wall_mask=torch.from_numpy(mask),
         labelled=torch.tensor([s.is_labelled for s in scans]),
     )
+
+
+def concat_batches(first: Batch, second: Batch) -> Batch:
+    """``first``'s scans then ``second``'s (labelled, then unlabelled), walls padded to one G.
+
+    A part without point normals gets zeros: only the unlabelled scans' normals are read
+    (by GMF), and labelled scans converted without normals must not drop them.
+    """
+    slots = max(first.walls.shape[1], second.walls.shape[1])
+
+    def pad(b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        extra = slots - b.walls.shape[1]
+        walls = torch.nn.functional.pad(b.walls, (0, 0, 0, extra))
+        mask = torch.nn.functional.pad(b.wall_mask, (0, extra), value=False)
+        return walls, mask
+
+    (w1, m1), (w2, m2) = pad(first), pad(second)
+    normals = None
+    if first.normals is not None or second.normals is not None:
+        normals = torch.cat(
+            [
+                b.normals if b.normals is not None else torch.zeros_like(b.points)
+                for b in (first, second)
+            ]
+        )
+    return Batch(
+        scan_ids=first.scan_ids + second.scan_ids,
+        points=torch.cat([first.points, second.points]),
+        normals=normals,
+        walls=torch.cat([w1, w2]),
+        wall_mask=torch.cat([m1, m2]),
+        labelled=torch.cat([first.labelled, second.labelled]),
+    )

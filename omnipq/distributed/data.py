@@ -35,7 +35,7 @@ import torch
 from ray.data.collate_fn import NumpyBatchCollateFn
 
 from omnipq.config import DataConfig, JobConfig, RayConfig, uses_gmf, uses_unlabelled
-from omnipq.data.batch import Batch
+from omnipq.data.batch import Batch, concat_batches
 from omnipq.data.scan import MAX_WALLS, WALL_DIM, ScanError
 from omnipq.training.data import default_unlabelled, split_labelled
 from omnipq.training.records import StepInputs
@@ -385,36 +385,6 @@ class ViewsCollate(NumpyBatchCollateFn):
             _batch_from_columns(batch, "student", self.labelled),
             _batch_from_columns(batch, "teacher", self.labelled),
         )
-
-
-def concat_batches(first: Batch, second: Batch) -> Batch:
-    """Labelled scans first, then unlabelled ones, walls padded to the larger G."""
-    slots = max(first.walls.shape[1], second.walls.shape[1])
-
-    def pad(b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        extra = slots - b.walls.shape[1]
-        walls = torch.nn.functional.pad(b.walls, (0, 0, 0, extra))
-        mask = torch.nn.functional.pad(b.wall_mask, (0, extra), value=False)
-        return walls, mask
-
-    (w1, m1), (w2, m2) = pad(first), pad(second)
-    normals = None
-    if first.normals is not None or second.normals is not None:
-        # Only the unlabelled scans' normals are used (GMF); zeros stand in for missing ones.
-        normals = torch.cat(
-            [
-                b.normals if b.normals is not None else torch.zeros_like(b.points)
-                for b in (first, second)
-            ]
-        )
-    return Batch(
-        scan_ids=first.scan_ids + second.scan_ids,
-        points=torch.cat([first.points, second.points]),
-        normals=normals,
-        walls=torch.cat([w1, w2]),
-        wall_mask=torch.cat([m1, m2]),
-        labelled=torch.cat([first.labelled, second.labelled]),
-    )
 
 
 def step_inputs_from_views(

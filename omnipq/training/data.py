@@ -18,7 +18,7 @@ from typing import TypeVar
 import numpy as np
 
 from omnipq.config import DataConfig, JobConfig, uses_gmf, uses_unlabelled
-from omnipq.data.batch import collate_scans
+from omnipq.data.batch import Batch, collate_scans, concat_batches
 from omnipq.data.preprocess import (
     ensure_normals,
     farthest_point_indices,
@@ -306,21 +306,30 @@ class StepInputStream:
 
     def batch_at(self, step: int) -> StepInputs:
         """The inputs of ``step`` (a pure function of the step and the seed)."""
-        student, teacher = [], []
+        parts: list[tuple[Batch, Batch | None]] = []
         for role, scans, per_step in (
             (_LABELLED, self.labelled, self.batch_size),
             (_UNLABELLED, self.unlabelled, self.num_unlabelled),
         ):
             if per_step == 0:
                 continue
-            for epoch, index in self._picks(scans, per_step, step, role):
-                s_view, t_view = self._views(scans[index], epoch, index, role)
-                student.append(s_view)
-                teacher.append(t_view)
-        return StepInputs(
-            student_view=collate_scans(student),
-            teacher_view=collate_scans(teacher) if self.with_teacher_view else None,
-        )
+            views = [
+                self._views(scans[index], epoch, index, role)
+                for epoch, index in self._picks(scans, per_step, step, role)
+            ]
+            # Each role is collated on its own: only the unlabelled scans carry the normals
+            # GMF reads, and one collate over both would drop them when the labelled have none.
+            parts.append(
+                (
+                    collate_scans([s for s, _ in views]),
+                    collate_scans([t for _, t in views]) if self.with_teacher_view else None,
+                )
+            )
+        student, teacher = parts[0]
+        for more_student, more_teacher in parts[1:]:
+            student = concat_batches(student, more_student)
+            teacher = concat_batches(teacher, more_teacher)
+        return StepInputs(student_view=student, teacher_view=teacher)
 
     def __iter__(self) -> StepInputStream:
         return self
