@@ -56,9 +56,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("cells", nargs="+", type=Path)
     args = parser.parse_args()
-    print(
-        "| cell | step | F1 | P | R | strict R | strict F1 | predictions / scan | walls / scan |"
-    )
+    print("| cell | step | F1 | P | R | strict R | strict F1 | predictions / scan | walls / scan |")
     print("|---|---|---|---|---|---|---|---|---|")
     for cell in args.cells:
         for s in scored_steps(cell):

@@ -38,7 +38,14 @@ from pathlib import Path
 
 import tomllib
 
-from omnipq.config import config_to_dict, load_config, merge_dicts, uses_unlabelled
+from omnipq.config import (
+    config_to_dict,
+    load_config,
+    merge_dicts,
+    uses_gmf,
+    uses_qmt,
+    uses_unlabelled,
+)
 
 log = logging.getLogger(__name__)
 
@@ -296,6 +303,22 @@ def stale_keys(stored: dict, current: dict, prefix: str = "") -> list[str]:
         elif a != b and not (isinstance(a, list | tuple) and list(a) == list(b or [])):
             keys.append(prefix + key)
     return keys
+
+
+def method_reads(method: str, key: str) -> bool:
+    """Whether a run of ``method`` reads the dotted config ``key``.
+
+    GMF's settings do not touch a run without GMF, nor QMT's a run without QMT, so a grid
+    that changes only those reuses such finished cells (its pretrainings, its EMA
+    controls) instead of refusing them as run with another config.
+    """
+    if key.startswith("semi.gmf_"):
+        return uses_gmf(method)
+    if key.startswith("semi.qmt_"):
+        return uses_qmt(method)
+    if key == "semi.unlabelled_per_batch":
+        return uses_unlabelled(method)
+    return True
 
 
 def run_cell(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Path) -> dict:
@@ -815,7 +838,7 @@ def run_experiment(args) -> int:
                 current = config_to_dict(
                     load_config(spec.base_job, cell_overrides(cell, spec, folders, out))
                 )
-                changed = stale_keys(stored, current)
+                changed = [k for k in stale_keys(stored, current) if method_reads(cell.method, k)]
                 if changed:
                     # Never overwrite a finished cell: a grid with other settings needs its
                     # own --out folder.

@@ -90,6 +90,20 @@ def test_stale_keys_names_changed_values_only():
     assert stale_keys(start, here) == ["train.seed"]
 
 
+def test_settings_a_method_never_reads_do_not_make_its_cell_stale():
+    from omnipq.experiments import method_reads
+
+    # A grid that only changes GMF's candidates reuses the pretraining and the EMA control.
+    for method in ("supervised", "supervised_ema", "qmt"):
+        assert not method_reads(method, "semi.gmf_num_candidates")
+    for method in ("gmf", "qmt_gmf"):
+        assert method_reads(method, "semi.gmf_num_candidates")
+    assert not method_reads("gmf", "semi.qmt_weight") and method_reads("qmt", "semi.qmt_weight")
+    assert not method_reads("supervised_ema", "semi.unlabelled_per_batch")
+    assert method_reads("supervised_ema", "semi.ema_max_momentum")
+    assert method_reads("supervised", "semi.method") and method_reads("supervised", "optim.lr")
+
+
 def test_only_keeps_the_pretrain_cells_it_needs():
     spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
     cells = selected_cells(spec, "omni-")
