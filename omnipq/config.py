@@ -7,12 +7,15 @@ section. Unknown keys and wrongly typed values are errors that name the key.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import tomllib
+
+log = logging.getLogger(__name__)
 
 
 class ConfigError(ValueError):
@@ -226,6 +229,8 @@ class SemiConfig:
     # Which teacher quad of a scene is refitted: uniform | weighted | best
     # (semi.gmf.select_quad_to_refine; the paper does not say, uniform is the released rule).
     gmf_pick: str = "uniform"
+    # The points nearest the quad (hybrid metric) that the mixture is fitted to: the paper's
+    # 10,000 of its 40,000-point scans. Keep it well below model.num_points.
     gmf_num_candidates: int = 10000
     gmf_min_points: int = 300
     gmf_num_size_samples: int = 16  # K_s
@@ -477,6 +482,22 @@ def validate_config(config: JobConfig) -> None:
     if config.semi.gmf_filter not in ("mixture", "fixed"):
         raise ConfigError(
             f"semi.gmf_filter: {config.semi.gmf_filter!r} is not 'mixture' or 'fixed'"
+        )
+    if (
+        uses_gmf(config.semi.method)
+        and config.semi.gmf_filter == "mixture"
+        and config.semi.gmf_num_candidates >= config.model.num_points
+    ):
+        # Not an error (the finished grids ran so), but the whole view's metric values are
+        # multi-modal (far walls, floor, clutter), and the two-gamma fit can split the
+        # wrong populations: benchmarks/results/gmf_filter_precision.md.
+        log.warning(
+            "semi.gmf_num_candidates = %d is not below model.num_points = %d: GMF's mixture "
+            "is fitted to the whole view, not to the points near the quad; the paper fits "
+            "it to 10,000 of a 40,000-point scan (a quarter: %d here)",
+            config.semi.gmf_num_candidates,
+            config.model.num_points,
+            config.model.num_points // 4,
         )
     if not 0.0 < config.data.labelled_fraction <= 1.0:
         raise ConfigError("data.labelled_fraction: must be in (0, 1]")
