@@ -21,6 +21,10 @@ SECTIONS = [
         "GMF pseudo-labels against the hidden GT walls of the unlabelled pool",
     ),
     (
+        "gmf_filter_precision",
+        "GMF's filter against the GT walls: how many candidates the mixture sees",
+    ),
+    (
         "long10_pick/semi",
         "Which quad GMF refits: qmt_gmf_grow against qmt_gmf_grow_best (grid long10_pick)",
     ),
@@ -33,6 +37,10 @@ SECTIONS = [
     (
         "omni_1000_eq10/semi",
         "The omni row over 1000 steps with L_GMF as Eq. (10) (grid omni_1000_eq10, seeds 0-2)",
+    ),
+    (
+        "omni_1000_cand1024/semi",
+        "The omni row with GMF's mixture on 1024 candidates (grid omni_1000_cand1024)",
     ),
     ("priority/semi", "The first grid (priority.toml: 800-step pretraining), superseded"),
     ("semi_analysis", "What the 800-step grid showed"),
