@@ -99,10 +99,15 @@ def main() -> int:
     parser.add_argument(
         "--weights", default="teacher", choices=("teacher", "student"), help="which to score"
     )
+    parser.add_argument(
+        "--candidates", type=int, help="semi.gmf_num_candidates (default: the job's)"
+    )
     args = parser.parse_args()
 
     teacher, config = load_model_for_inference(args.checkpoint, "cpu", args.weights)
     pick = args.pick or config.semi.gmf_pick
+    if args.candidates:
+        config = replace(config, semi=replace(config.semi, gmf_num_candidates=args.candidates))
     scans = sorted(read_folder(args.folder).scans, key=lambda s: s.scan_id)
     pool = scans[int(len(scans) * args.fraction) :][: args.num_scans]
     rng = np.random.default_rng(args.seed)
@@ -138,7 +143,8 @@ def main() -> int:
                 closer[name] += errors[name].corner[-1] < base
 
     print(f"checkpoint `{args.checkpoint}` ({args.weights}); {len(pool)} unlabelled scans x "
-          f"{args.views} views; {picked} teacher quads picked ({pick}); errors against the GT wall "
+          f"{args.views} views; {picked} teacher quads picked ({pick}); mixture on "
+          f"{config.semi.gmf_num_candidates} candidates; errors against the GT wall "
           "nearest each teacher quad; medians unless said")  # fmt: skip
     tolerance = config.eval.corner_tolerance  # the metric's test, all four corners within it
     print()
