@@ -59,6 +59,9 @@ def main() -> int:
     parser.add_argument("folder", help="a folder of scans with GT walls")
     parser.add_argument("--candidates", type=int, nargs="+", default=[4096, 1024])
     parser.add_argument("--num-scans", type=int, default=64)
+    parser.add_argument(
+        "--fraction", type=float, default=0.0, help="labelled share of the sorted ids to skip"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--weights", default="student", choices=("teacher", "student"), help="which to use"
@@ -67,7 +70,8 @@ def main() -> int:
     torch.set_num_threads(1)
 
     model, config = load_model_for_inference(args.checkpoint, "cpu", args.weights)
-    scans = sorted(read_folder(args.folder).scans, key=lambda s: s.scan_id)[: args.num_scans]
+    scans = sorted(read_folder(args.folder).scans, key=lambda s: s.scan_id)
+    scans = scans[int(len(scans) * args.fraction) :][: args.num_scans]
     rng = np.random.default_rng(args.seed)
     # Per candidate count: (threshold, kept, precision on the wall, on any wall, recall).
     rows: dict[int, list[tuple[float, int, float, float, float]]] = {n: [] for n in args.candidates}
