@@ -10,7 +10,7 @@ the quad nearest a wall most often, ``pseudo_label_quality.md``) is filtered onc
 
 - the mixture's threshold (hybrid metric units) and how many points it kept;
 - precision: the share of kept points on the GT wall nearest the teacher quad (within
-  0.1 m of its plane and of its rectangle), and on any GT wall;
+  0.1 m of its rectangle), and on any GT wall;
 - recall: the share of that wall's points of the view that were kept.
 
     .venv/bin/python benchmarks/gmf_filter_precision.py \\
@@ -30,7 +30,7 @@ from omnipq.data.batch import collate_scans
 from omnipq.data.preprocess import ensure_normals, sample_scan
 from omnipq.data.store import read_folder
 from omnipq.evaluation.metric import corner_distance_matrix
-from omnipq.geometry.quads import normalize_horizontal
+from omnipq.losses.supervised import seed_to_wall_distance
 from omnipq.semi.gmf import filter_quad_points
 from omnipq.training.checkpoint import load_model_for_inference
 from omnipq.training.step import request_refits
@@ -38,19 +38,13 @@ from omnipq.training.step import request_refits
 ON_WALL_TOLERANCE = 0.1  # metres: a point this near a GT wall's rectangle lies on it
 
 
-def on_wall(points: np.ndarray, wall: np.ndarray, tolerance: float = ON_WALL_TOLERANCE):
-    """(N,) bool: the points within ``tolerance`` of the GT wall's plane and rectangle.
+def wall_distances(points: np.ndarray, walls: np.ndarray) -> np.ndarray:
+    """(N, G) distance of each point to each GT wall rectangle (``seed_to_wall_distance``).
 
-    points: (N, 3); wall: (8,) ``[c, n, w, h]``.
+    points: (N, 3); walls: (G, 8) ``[c, n, w, h]``.
     """
-    normal = normalize_horizontal(wall[None, 3:6])[0]
-    tangent = np.array([-normal[1], normal[0], 0.0])
-    offset = points - wall[:3]
-    return (
-        (np.abs(offset @ normal) <= tolerance)
-        & (np.abs(offset @ tangent) <= wall[6] / 2 + tolerance)
-        & (np.abs(offset[:, 2]) <= wall[7] / 2 + tolerance)
-    )
+    as_torch = lambda a: torch.as_tensor(a, dtype=torch.float64)[None]  # noqa: E731
+    return seed_to_wall_distance(as_torch(points), as_torch(walls))[0].numpy()
 
 
 def main() -> int:
@@ -87,20 +81,18 @@ def main() -> int:
         if not requests:
             continue
         (request,) = requests
-        wall = walls[int(np.argmin(corner_distance_matrix(request.quad[None], walls)[0]))]
+        wall = int(np.argmin(corner_distance_matrix(request.quad[None], walls)[0]))
         points = torch.from_numpy(request.points)[None].float()  # (1, N, 3)
         normals = torch.from_numpy(request.normals)[None].float()
         quad = torch.from_numpy(np.asarray(request.quad, np.float32))[None]  # (1, 8)
-        own_all = on_wall(request.points.astype(np.float64), wall)
+        own_all = wall_distances(request.points, walls)[:, wall] <= ON_WALL_TOLERANCE
         for count in args.candidates:
             semi = replace(config.semi, gmf_filter="mixture", gmf_num_candidates=count)
             kept = filter_quad_points(points, normals, None, quad, semi)
             keep = kept.keep[0].numpy()
-            candidates = kept.points[0].numpy().astype(np.float64)
-            own = on_wall(candidates, wall)
-            anywall = np.zeros(len(candidates), bool)
-            for w in walls:
-                anywall |= on_wall(candidates, w)
+            candidates = kept.points[0].numpy()
+            near = wall_distances(candidates, walls) <= ON_WALL_TOLERANCE  # (K, G)
+            own, anywall = near[:, wall], near.any(1)
             num_kept = int(keep.sum())
             rows[count].append(
                 (

@@ -49,6 +49,19 @@ def test_wrong_type_is_an_error_naming_the_key():
         config_from_dict({"semi": {"gmf_pick": "top"}})
 
 
+def test_gmf_on_the_whole_view_is_warned(caplog):
+    whole = {"semi": {"method": "qmt_gmf", "gmf_num_candidates": 4096}}
+    with caplog.at_level("WARNING", logger="omnipq.config"):
+        config_from_dict({**whole, "model": {"num_points": 4096}})
+    assert "gmf_num_candidates = 4096" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="omnipq.config"):
+        config_from_dict({**whole, "semi": {"method": "qmt_gmf", "gmf_num_candidates": 1024}})
+        config_from_dict({"semi": {"method": "qmt", "gmf_num_candidates": 4096}})
+        config_from_dict({**whole, "model": {"num_points": 8192}})
+    assert "gmf_num_candidates" not in caplog.text
+
+
 def test_round_trip_through_plain_values():
     config = config_from_dict({"semi": {"method": "qmt_gmf"}, "model": {"preset": "paper"}})
     assert config_from_dict(config_to_dict(config)) == config

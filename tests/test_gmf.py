@@ -422,21 +422,6 @@ def test_quad_pick_rules_draw_from_the_quads_above_the_threshold_as_they_say():
         select_quad_to_refine(scores, 0.1, rule="top")
 
 
-def test_gmf_on_the_whole_view_is_warned(caplog):
-    from omnipq.config import config_from_dict
-
-    whole = {"semi": {"method": "qmt_gmf", "gmf_num_candidates": 4096}}
-    with caplog.at_level("WARNING", logger="omnipq.config"):
-        config_from_dict({**whole, "model": {"num_points": 4096}})
-    assert "gmf_num_candidates = 4096" in caplog.text
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="omnipq.config"):
-        config_from_dict({**whole, "semi": {"method": "qmt_gmf", "gmf_num_candidates": 1024}})
-        config_from_dict({"semi": {"method": "qmt", "gmf_num_candidates": 4096}})
-        config_from_dict({**whole, "model": {"num_points": 8192}})
-    assert "gmf_num_candidates" not in caplog.text
-
-
 def test_refiner_protocol_and_bank():
     rng = np.random.default_rng(10)
     points, normals = _room_points(rng, 1500, 2000)
