@@ -24,6 +24,7 @@ SECTIONS = [
         "gmf_filter_precision",
         "GMF's filter against the GT walls: how many candidates the mixture sees",
     ),
+    ("normal_quality", "Point normals on real ScanNet walls: how many neighbours"),
     (
         "long10_pick/semi",
         "Which quad GMF refits: qmt_gmf_grow against qmt_gmf_grow_best (grid long10_pick)",

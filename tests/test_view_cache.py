@@ -4,7 +4,7 @@ import numpy as np
 
 from omnipq.data.preprocess import farthest_point_indices
 from omnipq.data.scan import Scan
-from omnipq.training.data import StepInputStream, ViewCache, presample
+from omnipq.training.data import StepInputStream, ViewCache, presample, presample_indices
 
 
 def _scan(scan_id: str, n: int = 3000, labelled: bool = True) -> Scan:
@@ -22,6 +22,11 @@ def test_presample_is_a_seeded_subset_keyed_by_scan_id():
     original = {tuple(p) for p in scan.points}
     assert all(tuple(p) in original for p in first.points)
     assert presample(scan, 0) is scan and presample(scan, 10**6) is scan
+    # the subset's indices carry per-point labels along (benchmarks/normal_quality.py)
+    keep = presample_indices("a", scan.num_points, 1000)
+    assert np.all(np.diff(keep) > 0) and len(keep) == 1000
+    np.testing.assert_array_equal(scan.points[keep], first.points)
+    np.testing.assert_array_equal(presample_indices("a", 5, 0), np.arange(5))
 
 
 def test_disk_cache_is_reused_and_equals_fresh_fps(tmp_path):

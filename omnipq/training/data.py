@@ -84,6 +84,15 @@ def scan_key(scan_id: str) -> int:
     return zlib.crc32(scan_id.encode())
 
 
+def presample_indices(scan_id: str, total: int, num_points: int) -> np.ndarray:
+    """(min(total, num_points),) sorted indices of :func:`presample`'s subset (all when
+    ``num_points`` is 0 or not below ``total``)."""
+    if num_points <= 0 or total <= num_points:
+        return np.arange(total)
+    rng = np.random.default_rng(scan_key(scan_id))
+    return np.sort(rng.choice(total, size=num_points, replace=False))
+
+
 def presample(scan: Scan, num_points: int) -> Scan:
     """A seeded random subsample to ``num_points`` (no-op when smaller or ``num_points`` is 0).
 
@@ -92,9 +101,7 @@ def presample(scan: Scan, num_points: int) -> Scan:
     """
     if num_points <= 0 or scan.num_points <= num_points:
         return scan
-    rng = np.random.default_rng(scan_key(scan.scan_id))
-    keep = np.sort(rng.choice(scan.num_points, size=num_points, replace=False))
-    return select_points(scan, keep)
+    return select_points(scan, presample_indices(scan.scan_id, scan.num_points, num_points))
 
 
 class ViewCache:
