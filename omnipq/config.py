@@ -243,6 +243,11 @@ class SemiConfig:
     gmf_refit_steps: int = 1
     gmf_reach: float = 0.0
     gmf_async: bool = False  # True: refits come from the pool, keyed by scan and teacher step
+    # Asynchronous mode: a pseudo-label refined from a teacher more than this many steps
+    # older than the student is not used (0: no limit). A scan's label usually comes from its
+    # previous visit, one epoch of the unlabelled pool earlier (pool / unlabelled_per_batch
+    # steps), so a limit below that turns GMF off.
+    gmf_max_label_age: int = 0
     unlabelled_per_batch: int = 0  # 0: same as the labelled batch size
 
 
@@ -477,6 +482,8 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError(
             f"semi.gmf_pick: {config.semi.gmf_pick!r} is not one of {', '.join(QUAD_PICK_RULES)}"
         )
+    if config.semi.gmf_max_label_age < 0:
+        raise ConfigError("semi.gmf_max_label_age must be >= 0 (0: no limit)")
     if config.semi.gmf_refit_steps < 1 or config.semi.gmf_reach < 0:
         raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")
     if config.semi.gmf_filter not in ("mixture", "fixed"):

@@ -317,6 +317,7 @@ class _FailingRefiner(InProcessRefiner):
 
 @pytest.mark.slow
 def test_synchronous_gmf_gives_no_pseudo_label_when_this_steps_refit_fails():
+    """Sync mode uses this step's refits only; async mode older ones, up to an age limit."""
     config = tiny_config("gmf")
     state = build_train_state(config, "cpu")
     inputs = stream_for(config, *rooms()).batch_at(0)
@@ -343,6 +344,16 @@ def test_synchronous_gmf_gives_no_pseudo_label_when_this_steps_refit_fails():
         state, inputs, async_config, _FailingRefiner(config.semi), bank, step_generator(0, 0)
     )
     assert metrics.gmf > 0.0
+    # ... unless it is older than semi.gmf_max_label_age: at step 10 a limit of 5 steps
+    # drops the step -1 label, a limit of 11 keeps it.
+    for max_age, used in ((5, False), (11, True)):
+        aged = replace(async_config, semi=replace(async_config.semi, gmf_max_label_age=max_age))
+        state = build_train_state(aged, "cpu")
+        state.step = 10
+        metrics = train_step(
+            state, inputs, aged, _FailingRefiner(aged.semi), bank, step_generator(0, 10)
+        )
+        assert (metrics.gmf > 0.0) == used, max_age
 
 
 class _RecordingRefiner(InProcessRefiner):

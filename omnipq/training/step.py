@@ -11,8 +11,9 @@ Design choices (see the paper, Sec. III):
 - L_GMF = d(P(y_T), y_TR) (Eq. 10): the student final-head quad nearest to the
   teacher quad y_T by centre (Eq. 2) is pulled to its refit y_TR. Both are kept in
   the scan's own frame and moved by this step's T, so in asynchronous mode a
-  refit from an older teacher step maps the same way. Synchronous mode uses this
-  step's refits only: an invalid one gives no pseudo-label.
+  refit from an older teacher step maps the same way (at most
+  ``semi.gmf_max_label_age`` steps older, when set). Synchronous mode uses this step's
+  refits only: an invalid one gives no pseudo-label.
 """
 
 from __future__ import annotations
@@ -122,6 +123,18 @@ def collect_refits(
             results.append(result)
             waiting.discard((result.scan_id, result.teacher_step))
     return results, len(waiting)
+
+
+def oldest_usable_teacher_step(step: int, asynchronous: bool, max_age: int) -> int | None:
+    """The oldest teacher step whose pseudo-label the student may use at ``step``.
+
+    Synchronous mode: this step's own (an invalid refit means no pseudo-label, never an
+    older one). Asynchronous mode: any older one, or at most ``max_age`` steps old when
+    ``max_age`` > 0 (``semi.gmf_max_label_age``). None: no limit.
+    """
+    if not asynchronous:
+        return step
+    return step - max_age if max_age > 0 else None
 
 
 def pseudo_label_loss(
@@ -247,7 +260,9 @@ def train_step(
                 transforms,
                 bank,
                 unlabelled,
-                min_teacher_step=None if semi.gmf_async else state.step,
+                min_teacher_step=oldest_usable_teacher_step(
+                    state.step, semi.gmf_async, semi.gmf_max_label_age
+                ),
             )
             total = total + semi.gmf_weight * gmf
             gmf_value = float(gmf.detach())
