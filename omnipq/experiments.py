@@ -489,7 +489,7 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
         "omni_by_seed": {},  # method -> seed -> F1, likewise for the omni row
         # The same cells scored with the student weights (the baseline has no teacher: its
         # own F1); only cells whose student was scored (``evaluate_student``).
-        "student": {"fractions": {}, "omni": {}, "ablations": {}},
+        "student": {"fractions": {}, "omni": {}, "ablations": {}, "omni_by_seed": {}},
     }
     for r in results:
         key = f"{r['fraction']:g}"
@@ -504,6 +504,7 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
             student = _student_f1(r)
             if student is not None:
                 table["student"]["omni"].setdefault(name, []).append(student)
+                table["student"]["omni_by_seed"].setdefault(name, {})[str(r["seed"])] = student
         else:
             if abs(r["fraction"] - spec.ablation_fraction) < 1e-9:
                 table["ablations"].setdefault(r["variant"], []).append(final_f1(r))
@@ -677,6 +678,7 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
                     f"| {method} | {_seed_text(diffs)} | {_mean_text(diffs)} |"
                     for _, method, diffs in paired
                 ]
+        lines += _omni_against_labelled_only_student(table)
     if table["ablations"]:
         lines += ["", f"Ablations at {spec.ablation_fraction * 100:g} % labels:", ""]
         lines += ["| variant | F1 | student F1 |", "|---|---|---|"]
@@ -686,6 +688,35 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             for k, v in table["ablations"].items()
         ]
     return "\n".join(lines) + "\n"
+
+
+def _omni_against_labelled_only_student(table: dict) -> list[str]:
+    """Markdown lines: the omni methods paired with supervised_ema's student, for a grid
+    without a labelled_only cell. That student is labelled_only's training itself (its EMA
+    teacher never feeds back, ``test_supervised_ema_is_the_supervised_student_with_an_ema_
+    teacher``), so this is the comparison with the labelled domain alone over the same steps.
+    """
+    if "labelled_only" in table["omni_by_seed"]:
+        return []
+    base = table["student"].get("omni_by_seed", {}).get("supervised_ema", {})
+    rows = []
+    for method, per_seed in sorted(table["omni_by_seed"].items()):
+        if method == "supervised_ema":
+            continue
+        diffs = [(seed, f1 - base[seed]) for seed, f1 in sorted(per_seed.items()) if seed in base]
+        if diffs:
+            rows.append(f"| {method} | {_seed_text(diffs)} | {_mean_text(diffs)} |")
+    if not rows:
+        return []
+    return [
+        "",
+        "Omni, difference to labelled-only training (supervised_ema's student weights: the "
+        "same supervised steps on the labelled domain, no EMA):",
+        "",
+        "| method | per seed | mean |",
+        "|---|---|---|",
+        *rows,
+    ]
 
 
 def common_seed_medians(table: dict, spec: GridSpec) -> dict[str, tuple[int, dict[str, float]]]:

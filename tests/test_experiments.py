@@ -233,6 +233,41 @@ def test_summary_groups_f1_by_row_and_method():
     json.dumps(table)
 
 
+def test_an_omni_grid_without_labelled_only_pairs_with_the_controls_student():
+    spec = load_grid(ROOT / "benchmarks/grids/omni_1000_cand1024.toml")
+
+    def omni(method, seed, f1, student):
+        return {
+            "setting": "omni",
+            "method": method,
+            "fraction": 1.0,
+            "seed": seed,
+            "variant": "",
+            "summary": {"final_eval": {"f1": f1, "strict_f1": f1}},
+            "student_eval": {"f1": student},
+        }
+
+    table = summarize(
+        [
+            omni("supervised_ema", 0, 0.12, 0.10),
+            omni("supervised_ema", 1, 0.14, 0.15),
+            omni("qmt_gmf", 0, 0.13, 0.11),
+            omni("qmt_gmf", 1, 0.16, 0.14),
+        ],
+        spec,
+    )
+    text = markdown_tables(table, spec)
+    # the teacher's F1 against the control's teacher (+1.0, +2.0) and its student (+3.0, +1.0)
+    assert "| qmt_gmf | s0: +1.0, s1: +2.0 | +1.5 |" in text
+    labelled_only = text.split("difference to labelled-only training")[1]
+    assert "| qmt_gmf | s0: +3.0, s1: +1.0 | +2.0 |" in labelled_only
+    # with a labelled_only cell of its own, that one is the reference
+    with_own = summarize(
+        [omni("supervised", 0, 0.10, 0.10), omni("supervised_ema", 0, 0.12, 0.10)], spec
+    )
+    assert "difference to labelled-only training" not in markdown_tables(with_own, spec)
+
+
 def test_transforms_ablation_is_paired_with_its_unaugmented_control():
     spec = load_grid(ROOT / "benchmarks/grids/long10.toml")
 
