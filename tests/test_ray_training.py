@@ -141,12 +141,18 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
     # wait for it in the run's snapshot, and for a step after it, then kill rank 1.
     snapshot = config.run_dir.parent / "ray" / config.run.name / "checkpoint_manager_snapshot.json"
     deadline = time.monotonic() + 400
+    registered = False
     while time.monotonic() < deadline:
         registered = snapshot.is_file() and json.loads(snapshot.read_text())["checkpoint_results"]
         if registered and ray.get(ledger.max_step.remote()) >= 4:
             break
         time.sleep(0.2)
     step_at_kill = ray.get(ledger.max_step.remote())
+    # Without a registered checkpoint the kill would test a restart from scratch, and fail
+    # below for a reason that hides this one (a machine too loaded to reach step 4 in time).
+    assert registered and step_at_kill >= 4, (
+        f"no checkpoint registered and step 4 reached within 400 s (step {step_at_kill})"
+    )
     victim = next(w for w in ray.get(ledger.workers.remote()) if w.rank == 1 and w.attempt == 1)
     os.kill(victim.pid, signal.SIGKILL)
     thread.join(timeout=600)
