@@ -43,6 +43,10 @@ SECTIONS = [
         "omni_1000_cand1024/semi",
         "The omni row with GMF's mixture on 1024 candidates (grid omni_1000_cand1024)",
     ),
+    (
+        "omni_1000_grow_best/semi",
+        "The omni row with the best pick and the grown refit (grid omni_1000_grow_best)",
+    ),
     ("priority/semi", "The first grid (priority.toml: 800-step pretraining), superseded"),
     ("semi_analysis", "What the 800-step grid showed"),
     ("semi_followups", "Semi/omni follow-ups: omni continuation at a small LR, GMF extent rule"),
