@@ -34,6 +34,10 @@ SECTIONS = [
         "long10_1000_eq10/semi",
         "The 10 % row over 1000 steps with L_GMF as Eq. (10) (grid long10_1000_eq10, seeds 0-2)",
     ),
+    (
+        "long10_1000_cand1024/semi",
+        "The 10 % row with GMF's mixture on 1024 candidates (grid long10_1000_cand1024)",
+    ),
     ("omni_1000/semi", "The omni row over 1000 continuation steps (grid omni_1000, seeds 0-2)"),
     (
         "omni_1000_eq10/semi",
