@@ -27,12 +27,17 @@ from pathlib import Path
 import numpy as np
 
 from omnipq.data.pointcloud import estimate_normals
-from omnipq.data.scannet import load_votenet_scan, scan_ids_in_folder, wall_point_mask
+from omnipq.data.scannet import (
+    WALL_MAX_ABS_NZ,
+    load_votenet_scan,
+    plane_normal,
+    scan_ids_in_folder,
+    wall_point_mask,
+)
 from omnipq.training.data import presample_indices
 
 INLIER_M = 0.02  # metres: a point this near its instance's plane is scored
 MIN_INSTANCE_POINTS = 500
-VERTICAL_NZ = 0.2  # |n_z| below this: a wall plane (the wall rule of the GT conversion)
 
 
 def planar_wall_reference(
@@ -51,11 +56,9 @@ def planar_wall_reference(
         if len(members) < MIN_INSTANCE_POINTS:
             continue
         xyz = points[members].astype(np.float64)
-        centred = xyz - xyz.mean(axis=0)
-        _, _, vt = np.linalg.svd(centred, full_matrices=False)
-        normal = vt[2]
-        offset = centred @ normal
-        if abs(normal[2]) >= VERTICAL_NZ or np.sqrt(np.mean(offset**2)) >= max_rms:
+        normal = plane_normal(xyz)
+        offset = (xyz - xyz.mean(axis=0)) @ normal
+        if abs(normal[2]) >= WALL_MAX_ABS_NZ or np.sqrt(np.mean(offset**2)) >= max_rms:
             continue
         inliers = np.abs(offset) < INLIER_M
         indices.append(members[inliers])

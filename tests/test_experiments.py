@@ -25,6 +25,18 @@ from omnipq.experiments import (
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def cell_result(setting, method, fraction, seed, f1, variant=""):
+    """A finished cell's result.json as the summary reads it (strict F1 = F1)."""
+    return {
+        "setting": setting,
+        "method": method,
+        "fraction": fraction,
+        "seed": seed,
+        "variant": variant,
+        "summary": {"final_eval": {"f1": f1, "strict_f1": f1}},
+    }
+
+
 def test_every_method_cell_follows_its_pretrain_cell():
     spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
     cells = grid_cells(spec)
@@ -237,15 +249,7 @@ def test_an_omni_grid_without_labelled_only_pairs_with_the_controls_student():
     spec = load_grid(ROOT / "benchmarks/grids/omni_1000_cand1024.toml")
 
     def omni(method, seed, f1, student):
-        return {
-            "setting": "omni",
-            "method": method,
-            "fraction": 1.0,
-            "seed": seed,
-            "variant": "",
-            "summary": {"final_eval": {"f1": f1, "strict_f1": f1}},
-            "student_eval": {"f1": student},
-        }
+        return {**cell_result("omni", method, 1.0, seed, f1), "student_eval": {"f1": student}}
 
     table = summarize(
         [
@@ -272,14 +276,7 @@ def test_transforms_ablation_is_paired_with_its_unaugmented_control():
     spec = load_grid(ROOT / "benchmarks/grids/long10.toml")
 
     def ablation(variant, method, seed, f1):
-        return {
-            "setting": "ablation",
-            "method": method,
-            "fraction": 0.1,
-            "seed": seed,
-            "variant": variant,
-            "summary": {"final_eval": {"f1": f1, "strict_f1": f1}},
-        }
+        return cell_result("ablation", method, 0.1, seed, f1, variant)
 
     table = summarize(
         [

@@ -89,9 +89,10 @@ def _apply_homogeneous(matrix: np.ndarray, verts: np.ndarray) -> np.ndarray:
     return verts @ matrix[:3, :3].T + matrix[:3, 3]
 
 
-def _plane_normal(verts: np.ndarray) -> np.ndarray:
+def plane_normal(verts: np.ndarray) -> np.ndarray:
     """(V, 3) -> (3,) unit least-squares plane normal (smallest principal direction)."""
-    _, _, vt = np.linalg.svd(verts - verts.mean(axis=0))
+    # Thin SVD: a full one builds a (V, V) matrix, which a wall's thousands of points forbid.
+    _, _, vt = np.linalg.svd(verts - verts.mean(axis=0), full_matrices=False)
     return vt[-1]
 
 
@@ -142,7 +143,7 @@ def walls_from_scenecad(polygons: list[np.ndarray], axis_alignment: np.ndarray) 
     for verts in aligned:
         if len(verts) != 4:
             continue
-        normal = _plane_normal(verts)
+        normal = plane_normal(verts)
         if abs(normal[2]) >= WALL_MAX_ABS_NZ:
             continue
         center = verts.mean(axis=0)

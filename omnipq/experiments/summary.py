@@ -113,16 +113,21 @@ def _cell_text(values: list[float]) -> str:
 
 
 def paired_differences(
-    table: dict, reference: str = "baseline", omni: bool = False
+    table: dict,
+    reference: str = "baseline",
+    omni: bool = False,
+    reference_f1: dict[str, float] | None = None,
 ) -> list[tuple[str, str, list[tuple[str, float]]]]:
     """(fraction, method, [(seed, F1 - reference F1)]) for every method and seed that has a
     ``reference`` cell (a method or ablation of the row) of the same seed; with ``omni``
-    the omni row's (its fraction given as "omni", its baseline called labelled_only)."""
+    the omni row's (its fraction given as "omni", its baseline called labelled_only).
+    ``reference_f1`` (seed -> F1) replaces the reference cell's own F1, e.g. by its
+    student's."""
     rows = {"omni": table.get("omni_by_seed", {})} if omni else table.get("by_seed", {})
     out = []
     for key in rows if omni else sorted(rows, key=float):
         row = rows[key]
-        base = row.get(reference, {})
+        base = row.get(reference, {}) if reference_f1 is None else reference_f1
         for method, per_seed in sorted(row.items()):
             if method in ("baseline", "labelled_only", reference):
                 continue
@@ -263,15 +268,9 @@ def _omni_against_labelled_only_student(table: dict) -> list[str]:
     """
     if "labelled_only" in table["omni_by_seed"]:
         return []
-    base = table["student"].get("omni_by_seed", {}).get("supervised_ema", {})
-    rows = []
-    for method, per_seed in sorted(table["omni_by_seed"].items()):
-        if method == "supervised_ema":
-            continue
-        diffs = [(seed, f1 - base[seed]) for seed, f1 in sorted(per_seed.items()) if seed in base]
-        if diffs:
-            rows.append(f"| {method} | {_seed_text(diffs)} | {_mean_text(diffs)} |")
-    if not rows:
+    student = table["student"].get("omni_by_seed", {}).get("supervised_ema", {})
+    paired = paired_differences(table, "supervised_ema", omni=True, reference_f1=student)
+    if not paired:
         return []
     return [
         "",
@@ -280,7 +279,7 @@ def _omni_against_labelled_only_student(table: dict) -> list[str]:
         "",
         "| method | per seed | mean |",
         "|---|---|---|",
-        *rows,
+        *(f"| {m} | {_seed_text(diffs)} | {_mean_text(diffs)} |" for _, m, diffs in paired),
     ]
 
 
