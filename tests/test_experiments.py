@@ -272,6 +272,36 @@ def test_an_omni_grid_without_labelled_only_pairs_with_the_controls_student():
     assert "difference to labelled-only training" not in markdown_tables(with_own, spec)
 
 
+def test_a_row_without_a_baseline_cell_pairs_with_the_controls_student():
+    spec = load_grid(ROOT / "benchmarks/grids/long10_1000_cand1024.toml")
+
+    def cell(setting, method, seed, f1, student, variant=""):
+        return {
+            **cell_result(setting, method, 0.1, seed, f1, variant),
+            "student_eval": {"f1": student},
+        }
+
+    table = summarize(
+        [
+            cell("ablation", "supervised_ema", 0, 0.30, 0.32, "ema_control"),
+            cell("ablation", "supervised_ema", 1, 0.20, 0.22, "ema_control"),
+            cell("ablation", "supervised_ema", 0, 0.29, 0.31, "ema_control_restream"),
+            cell("semi", "qmt_gmf", 0, 0.33, 0.34),
+            cell("semi", "qmt_gmf", 1, 0.21, 0.23),
+        ],
+        spec,
+    )
+    text = markdown_tables(table, spec)
+    # against the control's teacher (+3.0, +1.0) and against its student (+1.0, -1.0)
+    assert "| 10 % | qmt_gmf | s0: +3.0, s1: +1.0 | +2.0 |" in text
+    section = text.split("Difference to the supervised baseline")[1].split("\n\n")[1]
+    # only qmt_gmf: the restream cell pairs with the control itself (the noise row)
+    assert section.splitlines()[2:] == ["| 10 % | qmt_gmf | s0: +1.0, s1: -1.0 | +0.0 |"]
+    # with a baseline cell of its own, that one is the reference
+    own = summarize([cell("semi", "supervised", 0, 0.30, 0.30)], spec)
+    assert "Difference to the supervised baseline" not in markdown_tables(own, spec)
+
+
 def test_transforms_ablation_is_paired_with_its_unaugmented_control():
     spec = load_grid(ROOT / "benchmarks/grids/long10.toml")
 

@@ -54,7 +54,13 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
         "omni_by_seed": {},  # method -> seed -> F1, likewise for the omni row
         # The same cells scored with the student weights (the baseline has no teacher: its
         # own F1); only cells whose student was scored (``evaluate_student``).
-        "student": {"fractions": {}, "omni": {}, "ablations": {}, "omni_by_seed": {}},
+        "student": {
+            "fractions": {},
+            "omni": {},
+            "ablations": {},
+            "by_seed": {},
+            "omni_by_seed": {},
+        },
     }
     for r in results:
         key = f"{r['fraction']:g}"
@@ -81,8 +87,7 @@ def summarize(results: list[dict], spec: GridSpec) -> dict:
             else:
                 # Also paired by seed with the baseline of the ablation's fraction: every
                 # variant continues the same pretrained checkpoint of its seed.
-                by_seed = table["by_seed"].setdefault(key, {})
-                by_seed.setdefault(r["variant"], {})[str(r["seed"])] = final_f1(r)
+                _add_by_seed(table, key, r["variant"], r)
     table["num_steps"] = spec.num_steps
     table["pretrain_steps"] = spec.pretrain_steps
     return table
@@ -95,11 +100,20 @@ def _add_to_row(table: dict, key: str, name: str, result: dict) -> None:
     table["fractions"].setdefault(key, {}).setdefault(name, []).append(f1)
     strict = table["strict"]["fractions"].setdefault(key, {})
     strict.setdefault(name, []).append(final_f1(result, "strict_f1"))
-    table["by_seed"].setdefault(key, {}).setdefault(name, {})[str(result["seed"])] = f1
+    _add_by_seed(table, key, name, result)
     student = _student_f1(result)
     if student is not None:
         row = table["student"]["fractions"].setdefault(key, {})
         row.setdefault(name, []).append(student)
+
+
+def _add_by_seed(table: dict, key: str, name: str, result: dict) -> None:
+    """A cell's F1, and its student's, by seed (for the paired differences)."""
+    seed = str(result["seed"])
+    table["by_seed"].setdefault(key, {}).setdefault(name, {})[seed] = final_f1(result)
+    student = _student_f1(result)
+    if student is not None:
+        table["student"]["by_seed"].setdefault(key, {}).setdefault(name, {})[seed] = student
 
 
 def _cell_text(values: list[float]) -> str:
@@ -121,13 +135,13 @@ def paired_differences(
     """(fraction, method, [(seed, F1 - reference F1)]) for every method and seed that has a
     ``reference`` cell (a method or ablation of the row) of the same seed; with ``omni``
     the omni row's (its fraction given as "omni", its baseline called labelled_only).
-    ``reference_f1`` (seed -> F1) replaces the reference cell's own F1, e.g. by its
-    student's."""
+    ``reference_f1`` (row key -> seed -> F1, the omni row's key being "omni") replaces the
+    reference cell's own F1, e.g. by its student's."""
     rows = {"omni": table.get("omni_by_seed", {})} if omni else table.get("by_seed", {})
     out = []
     for key in rows if omni else sorted(rows, key=float):
         row = rows[key]
-        base = row.get(reference, {}) if reference_f1 is None else reference_f1
+        base = row.get(reference, {}) if reference_f1 is None else reference_f1.get(key, {})
         for method, per_seed in sorted(row.items()):
             if method in ("baseline", "labelled_only", reference):
                 continue
@@ -200,6 +214,7 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
             f"| {float(key) * 100:g} % | {method} | {_seed_text(diffs)} | {_mean_text(diffs)} |"
             for key, method, diffs in paired
         ]
+    lines += _against_the_controls_student(table)
     controlled = [
         (key, method, diffs)
         for variant, control in MATCHED_CONTROLS.items()
@@ -260,16 +275,49 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _against_the_controls_student(table: dict) -> list[str]:
+    """Markdown lines: each method paired with the EMA control's student, in a fraction row
+    without a supervised baseline cell. That student is the baseline's training itself (its
+    EMA teacher never feeds back, ``test_supervised_ema_is_the_supervised_student_with_an_
+    ema_teacher``), so this is the issue's comparison with the supervised baseline."""
+    students = table["student"].get("by_seed", {})
+    reference = {
+        key: students.get(key, {}).get("ema_control", {})
+        for key, row in table.get("by_seed", {}).items()
+        if "baseline" not in row
+    }
+    paired = [
+        (key, method, diffs)
+        for key, method, diffs in paired_differences(table, "ema_control", reference_f1=reference)
+        if method != "ema_control_restream"  # its own pairing with the control is its noise
+    ]
+    if not paired:
+        return []
+    return [
+        "",
+        "Difference to the supervised baseline (ema_control's student weights: the baseline's "
+        "own supervised steps, no EMA), paired by seed:",
+        "",
+        "| labelled | method | per seed | mean |",
+        "|---|---|---|---|",
+        *(
+            f"| {float(key) * 100:g} % | {m} | {_seed_text(diffs)} | {_mean_text(diffs)} |"
+            for key, m, diffs in paired
+        ),
+    ]
+
+
 def _omni_against_labelled_only_student(table: dict) -> list[str]:
     """Markdown lines: the omni methods paired with supervised_ema's student, for a grid
     without a labelled_only cell. That student is labelled_only's training itself (its EMA
-    teacher never feeds back, ``test_supervised_ema_is_the_supervised_student_with_an_ema_
-    teacher``), so this is the comparison with the labelled domain alone over the same steps.
+    teacher never feeds back, ``test_supervised_ema_is_the_supervised_student_with_an_
+    ema_teacher``), so this is the comparison with the labelled domain alone over the same
+    steps.
     """
     if "labelled_only" in table["omni_by_seed"]:
         return []
     student = table["student"].get("omni_by_seed", {}).get("supervised_ema", {})
-    paired = paired_differences(table, "supervised_ema", omni=True, reference_f1=student)
+    paired = paired_differences(table, "supervised_ema", omni=True, reference_f1={"omni": student})
     if not paired:
         return []
     return [
