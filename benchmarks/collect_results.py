@@ -14,6 +14,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SECTIONS = [
+    ("claims", "Where the paper's claims stand (the summary of the sections below)"),
     ("semi", "Semi- and omni-supervised experiments (grid long10: 3000-step pretraining, 5-100 %)"),
     ("long10_analysis", "What the long10 grid shows"),
     (
@@ -25,6 +26,7 @@ SECTIONS = [
         "GMF's filter against the GT walls: how many candidates the mixture sees",
     ),
     ("normal_quality", "Point normals on real ScanNet walls: how many neighbours"),
+    ("score_threshold", "Quadness scores: precision and recall above each score threshold"),
     (
         "long10_pick/semi",
         "Which quad GMF refits: qmt_gmf_grow against qmt_gmf_grow_best (grid long10_pick)",
