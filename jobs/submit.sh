@@ -14,8 +14,11 @@ PYTHON=${PYTHON:-python}
 RAY=${RAY:-ray}
 cd "$(dirname "$0")/.."
 ID="omnipq-$(basename "$JOB" .toml)-$(date +%s)-$$"
+# The job needs the package and the job files, not the committed benchmark results (their
+# pretrained weights alone pass Ray's 100 MB upload limit) or local datasets and runs.
+EXCLUDES='{"excludes": ["/benchmarks/results/", "/data/", "/runs/", "/.git/"]}'
 "$RAY" job submit --address "$RAY_ADDRESS" --submission-id "$ID" --no-wait \
-  --working-dir . -- "$PYTHON" -m omnipq.job --config "$JOB" "$@"
+  --working-dir . --runtime-env-json "$EXCLUDES" -- "$PYTHON" -m omnipq.job --config "$JOB" "$@"
 "$RAY" job logs --address "$RAY_ADDRESS" --follow "$ID" || true
 STATUS=$("$RAY" job status --address "$RAY_ADDRESS" "$ID" 2>&1 | tail -n 5)
 echo "$STATUS"
