@@ -298,8 +298,17 @@ def test_a_row_without_a_baseline_cell_pairs_with_the_controls_student():
     # only qmt_gmf: the restream cell pairs with the control itself (the noise row)
     assert section.splitlines()[2:] == ["| 10 % | qmt_gmf | s0: +1.0, s1: -1.0 | +0.0 |"]
     # with a baseline cell of its own, that one is the reference
-    own = summarize([cell("semi", "supervised", 0, 0.30, 0.30)], spec)
-    assert "Difference to the supervised baseline" not in markdown_tables(own, spec)
+    own = summarize(
+        [
+            cell("semi", "supervised", 0, 0.30, 0.30),
+            cell("ablation", "supervised_ema", 0, 0.30, 0.32, "ema_control"),
+            cell("semi", "qmt_gmf", 0, 0.33, 0.34),
+        ],
+        spec,
+    )
+    text = markdown_tables(own, spec)
+    assert "Difference to the baseline" in text
+    assert "Difference to the supervised baseline" not in text
 
 
 def test_transforms_ablation_is_paired_with_its_unaugmented_control():
