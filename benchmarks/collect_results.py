@@ -40,6 +40,10 @@ SECTIONS = [
         "long10_1000_cand1024/semi",
         "The 10 % row with GMF's mixture on 1024 candidates (grid long10_1000_cand1024)",
     ),
+    (
+        "long10_1000_strong/semi",
+        "The 10 % row with each unlabelled term at about a tenth of the loss (long10_1000_strong)",
+    ),
     ("omni_1000/semi", "The omni row over 1000 continuation steps (grid omni_1000, seeds 0-2)"),
     (
         "omni_1000_eq10/semi",
@@ -52,6 +56,10 @@ SECTIONS = [
     (
         "omni_1000_grow_best/semi",
         "The omni row with the best pick and the grown refit (grid omni_1000_grow_best)",
+    ),
+    (
+        "omni_1000_strong/semi",
+        "The omni row with each unlabelled term at about a tenth of the loss (omni_1000_strong)",
     ),
     ("priority/semi", "The first grid (priority.toml: 800-step pretraining), superseded"),
     ("semi_analysis", "What the 800-step grid showed"),
