@@ -14,8 +14,8 @@ PYTHON=${PYTHON:-python}
 RAY=${RAY:-ray}
 cd "$(dirname "$0")/.."
 ID="omnipq-$(basename "$JOB" .toml)-$(date +%s)-$$"
-# The job needs the package and the job files, not the committed benchmark results (their
-# pretrained weights alone pass Ray's 100 MB upload limit) or local datasets and runs.
+# The job needs the package and the job files, not the committed benchmark results (111 MB
+# with their pretrained weights, past Ray's 100 MB upload limit) or local datasets and runs.
 EXCLUDES='{"excludes": ["/benchmarks/results/", "/data/", "/runs/", "/.git/"]}'
 "$RAY" job submit --address "$RAY_ADDRESS" --submission-id "$ID" --no-wait \
   --working-dir . --runtime-env-json "$EXCLUDES" -- "$PYTHON" -m omnipq.job --config "$JOB" "$@"
