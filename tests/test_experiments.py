@@ -25,16 +25,20 @@ from omnipq.experiments import (
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def cell_result(setting, method, fraction, seed, f1, variant=""):
-    """A finished cell's result.json as the summary reads it (strict F1 = F1)."""
-    return {
+def cell_result(setting, method, fraction, seed, f1, variant="", strict_f1=None, student=None):
+    """A finished cell's result.json as the summary reads it (strict F1 = F1 unless given),
+    with its student's score when ``student`` is given."""
+    result = {
         "setting": setting,
         "method": method,
         "fraction": fraction,
         "seed": seed,
         "variant": variant,
-        "summary": {"final_eval": {"f1": f1, "strict_f1": f1}},
+        "summary": {"final_eval": {"f1": f1, "strict_f1": f1 if strict_f1 is None else strict_f1}},
     }
+    if student is not None:
+        result["student_eval"] = {"f1": student}
+    return result
 
 
 def test_every_method_cell_follows_its_pretrain_cell():
@@ -181,14 +185,7 @@ def test_summary_groups_f1_by_row_and_method():
     spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
 
     def result(setting, method, fraction, seed, f1, variant=""):
-        return {
-            "setting": setting,
-            "method": method,
-            "fraction": fraction,
-            "seed": seed,
-            "variant": variant,
-            "summary": {"final_eval": {"f1": f1, "strict_f1": f1 / 2}},
-        }
+        return cell_result(setting, method, fraction, seed, f1, variant, strict_f1=f1 / 2)
 
     table = summarize(
         [
@@ -249,7 +246,7 @@ def test_an_omni_grid_without_labelled_only_pairs_with_the_controls_student():
     spec = load_grid(ROOT / "benchmarks/grids/omni_1000_cand1024.toml")
 
     def omni(method, seed, f1, student):
-        return {**cell_result("omni", method, 1.0, seed, f1), "student_eval": {"f1": student}}
+        return cell_result("omni", method, 1.0, seed, f1, student=student)
 
     table = summarize(
         [
@@ -276,10 +273,7 @@ def test_a_row_without_a_baseline_cell_pairs_with_the_controls_student():
     spec = load_grid(ROOT / "benchmarks/grids/long10_1000_cand1024.toml")
 
     def cell(setting, method, seed, f1, student, variant=""):
-        return {
-            **cell_result(setting, method, 0.1, seed, f1, variant),
-            "student_eval": {"f1": student},
-        }
+        return cell_result(setting, method, 0.1, seed, f1, variant, student=student)
 
     table = summarize(
         [
@@ -345,15 +339,16 @@ def test_a_control_runs_once_at_every_fraction_and_joins_each_row(tmp_path):
     assert controls == expected
 
     def control(fraction, seed, f1):
-        return {
-            "setting": "ablation",
-            "method": "supervised_ema",
-            "fraction": fraction,
-            "seed": seed,
-            "variant": "ema_control",
-            "summary": {"final_eval": {"f1": f1, "strict_f1": f1 / 2}},
-            "student_eval": {"f1": f1 + 0.1},
-        }
+        return cell_result(
+            "ablation",
+            "supervised_ema",
+            fraction,
+            seed,
+            f1,
+            "ema_control",
+            strict_f1=f1 / 2,
+            student=f1 + 0.1,
+        )
 
     def semi(method, fraction, seed, f1):
         return {**control(fraction, seed, f1), "setting": "semi", "method": method}
