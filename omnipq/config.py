@@ -249,6 +249,11 @@ class SemiConfig:
     # steps), so a limit below that turns GMF off.
     gmf_max_label_age: int = 0
     unlabelled_per_batch: int = 0  # 0: same as the labelled batch size
+    # An extension beyond the paper (omnipq.semi.support), off at 0: on unlabelled scans, the
+    # student's final-head proposals whose face is covered by in-plane points in less than
+    # support_min_coverage of its 0.4 m cells are trained towards "no wall" with this weight.
+    support_weight: float = 0.0
+    support_min_coverage: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -486,6 +491,10 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError("semi.gmf_max_label_age must be >= 0 (0: no limit)")
     if config.semi.gmf_refit_steps < 1 or config.semi.gmf_reach < 0:
         raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")
+    if config.semi.support_weight < 0 or not 0 <= config.semi.support_min_coverage <= 1:
+        raise ConfigError(
+            "semi.support_weight must be >= 0 and semi.support_min_coverage in [0, 1]"
+        )
     if config.semi.gmf_filter not in ("mixture", "fixed"):
         raise ConfigError(
             f"semi.gmf_filter: {config.semi.gmf_filter!r} is not 'mixture' or 'fixed'"

@@ -199,6 +199,30 @@ def test_supervised_ema_is_the_supervised_student_with_an_ema_teacher():
             torch.testing.assert_close(t.double(), r, rtol=0, atol=1e-6)
 
 
+def test_the_support_term_adds_its_weighted_value_on_the_unlabelled_scenes_only():
+    """semi.support_weight (an extension): the same step with and without it differs in the
+    loss by exactly weight x the term, which acts on the unlabelled scenes' proposals."""
+    base = tiny_config("qmt", dropout=0.0)
+    weight = 0.7
+    configs = [base, replace(base, semi=replace(base.semi, support_weight=weight))]
+    results = []
+    for config in configs:
+        torch.manual_seed(5)
+        state = build_train_state(config, "cpu")
+        inputs = next(stream_for(config, *rooms()))
+        results.append(train_step(state, inputs, config, None, None, step_generator(0, 0)))
+    without, with_support = results
+    assert without.support == 0 and without.support_unsupported == 0
+    num_proposals = base.model.num_proposals
+    # An untrained model's quads mostly float in the room: most are unsupported.
+    assert 0 < with_support.support_unsupported <= with_support.num_unlabelled * num_proposals
+    assert with_support.support > 0
+    assert with_support.loss == pytest.approx(
+        without.loss + weight * with_support.support, rel=1e-5
+    )
+    assert with_support.supervised == pytest.approx(without.supervised, rel=1e-6)
+
+
 @pytest.mark.parametrize("plain", [False, True])
 def test_consistency_is_zero_for_identical_teacher_and_view(plain):
     torch.manual_seed(2)

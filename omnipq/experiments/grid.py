@@ -292,7 +292,7 @@ def method_reads(method: str, key: str) -> bool:
         return uses_gmf(method)
     if key.startswith("semi.qmt_"):
         return uses_qmt(method)
-    if key == "semi.unlabelled_per_batch":
+    if key == "semi.unlabelled_per_batch" or key.startswith("semi.support_"):
         return uses_unlabelled(method)
     return True
 

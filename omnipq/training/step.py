@@ -14,6 +14,9 @@ Design choices (see the paper, Sec. III):
   refit from an older teacher step maps the same way (at most
   ``semi.gmf_max_label_age`` steps older, when set). Synchronous mode uses this step's
   refits only: an invalid one gives no pseudo-label.
+- ``semi.support_weight`` > 0 adds a term beyond the paper (omnipq.semi.support): on the
+  unlabelled scans, final-head proposals that the student's own view of the scan leaves
+  unsupported are trained towards "no wall".
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from omnipq.semi.qmt import (
     sigmoid_rampup,
 )
 from omnipq.semi.refiner import PseudoLabelBank, PseudoLabelRefiner, RefinedQuad, RefineRequest
+from omnipq.semi.support import quad_point_coverage, unsupported_score_loss
 from omnipq.training.records import StepInputs, StepMetrics
 from omnipq.training.state import TrainState
 
@@ -217,8 +221,8 @@ def train_step(
     )
     total = supervised.total
 
-    qmt_value = qmt_weight = distance = gmf_value = 0.0
-    requested = accepted = missed = 0
+    qmt_value = qmt_weight = distance = gmf_value = support_value = 0.0
+    requested = accepted = missed = unsupported = 0
     if uses_unlabelled(method):
         if state.teacher is None:
             raise ValueError(f"semi.method = {method!r} needs a teacher, the train state has none")
@@ -267,6 +271,24 @@ def train_step(
             total = total + semi.gmf_weight * gmf
             gmf_value = float(gmf.detach())
 
+        if semi.support_weight > 0:
+            if student_batch.normals is None:
+                raise ValueError("semi.support_weight > 0 needs point normals in the batch")
+            unlabelled_scenes = ~student_batch.labelled  # (B,)
+            # Labelled scenes have their score targets already; only the others are measured.
+            coverage = torch.ones_like(output.final.quadness.detach())  # (B, Q)
+            coverage[unlabelled_scenes] = quad_point_coverage(
+                student_batch.points[unlabelled_scenes],
+                student_batch.normals[unlabelled_scenes],
+                output.final.as_quads()[unlabelled_scenes],
+            )  # in this step's frame, like the points
+            support = unsupported_score_loss(
+                output.final.score_logits, coverage, unlabelled_scenes, semi.support_min_coverage
+            )
+            total = total + semi.support_weight * support.total
+            support_value = float(support.total.detach())
+            unsupported = support.num_unsupported
+
     state.optimizer.zero_grad(set_to_none=True)
     total.backward()
     params = [p for p in state.student.parameters() if p.grad is not None]
@@ -295,6 +317,8 @@ def train_step(
         qmt=qmt_value,
         qmt_weight=float(qmt_weight),
         gmf=gmf_value,
+        support=support_value,
+        support_unsupported=unsupported,
         teacher_student_distance=distance,
         pseudo_labels_requested=requested,
         pseudo_labels_accepted=accepted,

@@ -1,0 +1,139 @@
+"""Do a kept quad's supporting points tell a wall from a false positive better than its score?
+
+On the arkit-like rooms every omni model keeps about 50 quads per room for 7.45 walls after
+NMS (precision 7.5-9.6 %), and its quadness scores are saturated there (score_threshold.md).
+This measures, for every quad a cell's model keeps on its own val split (score > 0.5, then
+NMS), whether it matches a wall (all four corners within the protocol's 0.4 m) and three
+measures of the points behind it, in the 4096-point view the model saw:
+
+- ``score``: the model's quadness;
+- ``density``: points within 0.1 m of the quad's plane, inside its extent, with a normal
+  within 30 degrees of the quad's, per square metre of the quad;
+- ``coverage``: the share of 0.4 m x 0.4 m cells of the quad's face holding such a point;
+- ``gmf``: the points GMF's mixture filter keeps (1024 candidates) per square metre.
+
+It prints the AUC of each measure for "matches a wall" (0.5: no better than chance) and the
+F1 of the protocol when quads whose coverage is below a threshold are also dropped: what a
+score trained on the unlabelled scans' own points could at most buy. Diagnostic only.
+
+    .venv/bin/python benchmarks/score_support.py \
+        benchmarks/results/omni_1000_eq10/cells/omni-*-p1-s*
+
+(the command behind results/score_support.md is printed there).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from omnipq.config import SemiConfig
+from omnipq.data.preprocess import ensure_normals, sample_scan
+from omnipq.data.store import read_folder
+from omnipq.evaluation.metric import match_walls, postprocess_quads, precision_recall_f1
+from omnipq.semi.gmf import filter_quad_points, hybrid_point_quad_metric
+from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
+from omnipq.training.data import validation_scans
+from omnipq.training.predict import PREDICT_SEED, predict_raw
+
+PLANE_DISTANCE = 0.1  # m
+NORMAL_COS = float(np.cos(np.radians(30.0)))
+CELL = 0.4  # m, the coverage grid, the protocol's corner tolerance
+COVERAGE_THRESHOLDS = (0.0, 0.2, 0.4, 0.6, 0.8)
+GMF_FILTER = SemiConfig(gmf_num_candidates=1024)
+
+
+def support_measures(points: np.ndarray, normals: np.ndarray, quads: np.ndarray):
+    """(N, 3) points, (N, 3) normals, (P, >=8) quads -> (density, coverage, gmf), (P,) each."""
+    if len(quads) == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    quads_t = torch.from_numpy(np.ascontiguousarray(quads[:, :8])).double()
+    pts = torch.from_numpy(points).double()[None].expand(len(quads), -1, -1)
+    nrm = torch.from_numpy(normals).double()[None].expand(len(quads), -1, -1)
+    metric = hybrid_point_quad_metric(pts, nrm, quads_t)
+    normal = quads_t[:, None, 3:6] / quads_t[:, None, 3:6].norm(dim=-1, keepdim=True)
+    cos = (nrm * normal).sum(-1).abs()
+    support = (
+        (metric.perpendicular < PLANE_DISTANCE) & (metric.out_of_quad == 0) & (cos > NORMAL_COS)
+    )
+    area = (quads_t[:, 6] * quads_t[:, 7]).clamp(min=1e-3)
+    density = support.sum(1) / area
+    # Face coordinates of each supporting point: along the horizontal axis and up.
+    axis = torch.stack([normal[..., 1], -normal[..., 0], torch.zeros_like(normal[..., 0])], -1)
+    axis = axis / axis.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    offset = pts - quads_t[:, None, 0:3]
+    u = (offset * axis).sum(-1) + quads_t[:, None, 6] / 2
+    v = offset[..., 2] + quads_t[:, None, 7] / 2
+    coverage = np.zeros(len(quads))
+    for p in range(len(quads)):
+        nu = max(1, int(np.ceil(float(quads_t[p, 6]) / CELL)))
+        nv = max(1, int(np.ceil(float(quads_t[p, 7]) / CELL)))
+        mask = support[p]
+        iu = (u[p, mask] / CELL).long().clamp(0, nu - 1)
+        iv = (v[p, mask] / CELL).long().clamp(0, nv - 1)
+        coverage[p] = len(set((iu * nv + iv).tolist())) / (nu * nv)
+    kept = filter_quad_points(pts.float(), nrm.float(), None, quads_t.float(), GMF_FILTER)
+    gmf = kept.keep.sum(1).double() / area
+    return density.numpy(), coverage, gmf.numpy()
+
+
+def auc(values: np.ndarray, positive: np.ndarray) -> float:
+    """Mann-Whitney AUC of ``values`` for ``positive`` (ties count half)."""
+    pos, neg = values[positive], values[~positive]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    return float(greater / (len(pos) * len(neg)))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("cells", nargs="+", type=Path, help="cell folders with checkpoint.pt")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(
+        "| cell | kept / scan | walls matched | AUC score | AUC density | AUC coverage | "
+        "AUC gmf | F1 at coverage >= " + " / ".join(f"{t:g}" for t in COVERAGE_THRESHOLDS) + " |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for cell in args.cells:
+        checkpoint = cell / "checkpoint.pt"
+        weights = "teacher" if checkpoint_has_teacher(checkpoint) else "student"
+        model, config = load_model_for_inference(checkpoint, "cpu", weights)
+        scans = validation_scans(read_folder(config.data.val).scans, config.data)
+        raw = predict_raw(model, scans, config.model)
+        rows, num_gt = [], 0
+        counts = {t: [0, 0] for t in COVERAGE_THRESHOLDS}  # tp, predictions
+        for scan in scans:
+            view = ensure_normals(sample_scan(scan, config.model.num_points, PREDICT_SEED))
+            kept = postprocess_quads(raw[scan.scan_id], config.eval)
+            tp = match_walls(kept, scan.walls, config.eval.corner_tolerance)
+            density, coverage, gmf = support_measures(view.points, view.normals, kept)
+            rows.append(np.stack([kept[:, 8], density, coverage, gmf, tp], axis=1))
+            num_gt += len(scan.walls)
+            for t in COVERAGE_THRESHOLDS:
+                # The threshold drops quads after the protocol's NMS; a recall a stricter NMS
+                # would recover is not counted.
+                keep = coverage >= t
+                counts[t][0] += int(tp[keep].sum())
+                counts[t][1] += int(keep.sum())
+        table = np.concatenate(rows)
+        positive = table[:, 4] > 0
+        aucs = [auc(table[:, k], positive) for k in range(4)]
+        f1s = [100 * precision_recall_f1(tp, n, num_gt)[2] for tp, n in counts.values()]
+        print(
+            f"| {cell.name} ({weights}) | {len(table) / len(scans):.1f} | "
+            f"{100 * positive.mean():.1f} % | "
+            + " | ".join(f"{a:.2f}" for a in aucs)
+            + " | "
+            + " / ".join(f"{f:.1f}" for f in f1s)
+            + " |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()

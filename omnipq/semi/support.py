@@ -1,0 +1,137 @@
+"""Point support of predicted quads, and a score term on the unsupported ones.
+
+**An extension beyond the paper** (off by default, ``semi.support_weight = 0``). The paper's
+two unlabelled terms act on the geometry of matched quads: QMT (Eq. 3) pulls the student
+quad nearest each teacher quad, GMF (Eq. 10) one student quad per scene to its refit.
+Neither has a term on the quadness of a quad that matches no wall, and on a new domain
+those false positives are what holds F1 down: on the arkit-like rooms every omni model
+keeps about 50 quads per room for 7.45 walls, 62 % of them on no wall's plane
+(benchmarks/results/score_support.md). An unlabelled scan still says where its walls are
+not: a quad whose face holds almost no points lying in its plane cannot be a wall. This
+term makes the student score such quads as non-walls.
+
+Pure tensor math, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+# A supporting point lies within this distance of the quad's plane (m) ...
+SUPPORT_PLANE_DISTANCE = 0.1
+# ... with its normal within this angle of the quad's (either sign: estimated normals have
+# no reliable one) ...
+SUPPORT_NORMAL_ANGLE_DEG = 30.0
+# ... and the quad's face is cut into square cells of this side (m), the protocol's corner
+# tolerance: coverage is the share of cells holding a supporting point. A share of cells,
+# not a point density, so that a sensor's point density does not enter.
+SUPPORT_CELL = 0.4
+# Faces larger than this many cells along the wall / up are counted on this grid (the
+# rest of the face is clipped into the last cell): 12.8 m x 6.4 m, above any room's wall.
+_MAX_CELLS_U = 32
+_MAX_CELLS_V = 16
+
+
+def quad_point_coverage(
+    points: torch.Tensor,
+    normals: torch.Tensor,
+    quads: torch.Tensor,
+    plane_distance: float = SUPPORT_PLANE_DISTANCE,
+    normal_angle_deg: float = SUPPORT_NORMAL_ANGLE_DEG,
+    cell: float = SUPPORT_CELL,
+) -> torch.Tensor:
+    """The share of each quad's face cells that hold a point lying in the quad's plane.
+
+    Args:
+        points: (B, N, 3) scan points (padding by repetition is harmless).
+        normals: (B, N, 3) unit point normals, any sign.
+        quads: (B, Q, >=8) ``[c, n, w, h, ...]``, vertical quads (the face spans the
+            horizontal axis ``n x z`` and ``z``).
+    Returns:
+        (B, Q) coverage in [0, 1], no gradient.
+    """
+    with torch.no_grad():
+        quads = quads[..., :8].to(points.dtype)
+        center = quads[..., 0:3]  # (B, Q, 3)
+        normal = F.normalize(quads[..., 3:6], dim=-1, eps=1e-12)
+        width = quads[..., 6].clamp(min=1e-6)  # (B, Q)
+        height = quads[..., 7].clamp(min=1e-6)
+        axis = torch.stack(
+            [normal[..., 1], -normal[..., 0], torch.zeros_like(normal[..., 0])], dim=-1
+        )
+        axis = F.normalize(axis, dim=-1, eps=1e-12)  # (B, Q, 3)
+
+        def coordinate(direction: torch.Tensor) -> torch.Tensor:
+            """(B, Q, 3) -> (B, Q, N): (p - c) . direction, as one matmul per scene."""
+            along = direction @ points.transpose(1, 2)
+            return along - (center * direction).sum(-1, keepdim=True)
+
+        across = coordinate(normal).abs()
+        u = coordinate(axis) + width[..., None] / 2  # along the wall, from its edge
+        v = points[:, None, :, 2] - center[..., 2:3] + height[..., None] / 2  # up, from its bottom
+        cos = (normal @ normals.transpose(1, 2)).abs()
+        supports = (
+            (across < plane_distance)
+            & (cos > math.cos(math.radians(normal_angle_deg)))
+            & (u >= 0)
+            & (u <= width[..., None])
+            & (v >= 0)
+            & (v <= height[..., None])
+        )  # (B, Q, N)
+        num_u = torch.ceil(width / cell).clamp(1, _MAX_CELLS_U).long()  # (B, Q)
+        num_v = torch.ceil(height / cell).clamp(1, _MAX_CELLS_V).long()
+        iu = torch.minimum((u / cell).long().clamp(min=0), num_u[..., None] - 1)
+        iv = torch.minimum((v / cell).long().clamp(min=0), num_v[..., None] - 1)
+        num_cells = _MAX_CELLS_U * _MAX_CELLS_V
+        # Points that support nothing go to one spare column, dropped after the scatter.
+        index = torch.where(supports, iu * _MAX_CELLS_V + iv, torch.full_like(iu, num_cells))
+        occupied = torch.zeros((*index.shape[:2], num_cells + 1), dtype=torch.bool)
+        occupied = occupied.to(points.device).scatter_(-1, index, True)[..., :num_cells]
+        return occupied.sum(-1).to(points.dtype) / (num_u * num_v).to(points.dtype)
+
+
+class SupportScoreLoss(NamedTuple):
+    """The unsupported-quad score term.
+
+    Fields:
+        total: scalar, the mean cross-entropy towards "no wall" over the unsupported
+            proposals of the selected scenes; a zero tied to the graph when there are none.
+        num_unsupported: (detached) how many proposals took part.
+        mean_coverage: (detached) mean coverage over the selected scenes' proposals.
+    """
+
+    total: torch.Tensor
+    num_unsupported: int
+    mean_coverage: float
+
+
+def unsupported_score_loss(
+    score_logits: torch.Tensor,
+    coverage: torch.Tensor,
+    scene_mask: torch.Tensor,
+    min_coverage: float,
+) -> SupportScoreLoss:
+    """Cross-entropy towards "no wall" for every proposal whose coverage is below
+    ``min_coverage``, in the masked scenes. Only negatives: a supported quad is not pushed
+    up, since a quad on a wall's plane with the wrong extent is supported too.
+
+    Args:
+        score_logits: (B, Q, 2) the student's (no wall, wall) logits.
+        coverage: (B, Q) from :func:`quad_point_coverage`.
+        scene_mask: (B,) bool, the scenes that take part (the unlabelled ones).
+    """
+    unsupported = (coverage < min_coverage) & scene_mask[:, None]  # (B, Q)
+    ce = -F.log_softmax(score_logits, dim=-1)[..., 0]  # (B, Q)
+    count = unsupported.sum()
+    # Multiplying by the mask (not indexing) keeps the graph shape fixed for DDP.
+    total = (ce * unsupported).sum() / count.clamp(min=1)
+    selected = coverage[scene_mask]
+    return SupportScoreLoss(
+        total=total,
+        num_unsupported=int(count),
+        mean_coverage=float(selected.mean()) if selected.numel() else 0.0,
+    )
