@@ -4,12 +4,16 @@ On the arkit-like rooms every omni model keeps about 50 quads per room for 7.45 
 NMS (precision 7.5-9.6 %), and its quadness scores are saturated there (score_threshold.md).
 This measures, for every quad a cell's model keeps on its own val split (score > 0.5, then
 NMS), whether it matches a wall (all four corners within the protocol's 0.4 m) and three
-measures of the points behind it, in the 4096-point view the model saw:
+measures of the points behind it, in the 4096-point view the model saw; an unmatched quad
+is "on a wall's plane" when its centre lies within 0.15 m of a wall's plane and inside its
+width, with its normal within 15 degrees of the wall's (the wrong extent on a real wall),
+else "off every wall":
 
 - ``score``: the model's quadness;
 - ``density``: points within 0.1 m of the quad's plane, inside its extent, with a normal
   within 30 degrees of the quad's, per square metre of the quad;
-- ``coverage``: the share of 0.4 m x 0.4 m cells of the quad's face holding such a point;
+- ``coverage``: the share of 0.4 m x 0.4 m cells of the quad's face holding such a point
+  (omnipq.semi.support.quad_point_coverage, what semi.support_weight trains on);
 - ``gmf``: the points GMF's mixture filter keeps (1024 candidates) per square metre.
 
 It prints the AUC of each measure for "matches a wall" (0.5: no better than chance) and the
@@ -33,15 +37,22 @@ import torch
 from omnipq.config import SemiConfig
 from omnipq.data.preprocess import ensure_normals, sample_scan
 from omnipq.data.store import read_folder
-from omnipq.evaluation.metric import match_walls, postprocess_quads, precision_recall_f1
+from omnipq.evaluation.metric import (
+    match_walls,
+    match_walls_strict,
+    postprocess_quads,
+    precision_recall_f1,
+)
 from omnipq.semi.gmf import filter_quad_points, hybrid_point_quad_metric
+from omnipq.semi.support import (
+    SUPPORT_NORMAL_ANGLE_DEG,
+    SUPPORT_PLANE_DISTANCE,
+    quad_point_coverage,
+)
 from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
 from omnipq.training.data import validation_scans
 from omnipq.training.predict import PREDICT_SEED, predict_raw
 
-PLANE_DISTANCE = 0.1  # m
-NORMAL_COS = float(np.cos(np.radians(30.0)))
-CELL = 0.4  # m, the coverage grid, the protocol's corner tolerance
 COVERAGE_THRESHOLDS = (0.0, 0.2, 0.4, 0.6, 0.8)
 GMF_FILTER = SemiConfig(gmf_num_candidates=1024)
 
@@ -56,28 +67,30 @@ def support_measures(points: np.ndarray, normals: np.ndarray, quads: np.ndarray)
     metric = hybrid_point_quad_metric(pts, nrm, quads_t)
     normal = quads_t[:, None, 3:6] / quads_t[:, None, 3:6].norm(dim=-1, keepdim=True)
     cos = (nrm * normal).sum(-1).abs()
-    support = (
-        (metric.perpendicular < PLANE_DISTANCE) & (metric.out_of_quad == 0) & (cos > NORMAL_COS)
-    )
+    support = (metric.perpendicular < SUPPORT_PLANE_DISTANCE) & (metric.out_of_quad == 0)
+    support &= cos > np.cos(np.radians(SUPPORT_NORMAL_ANGLE_DEG))
     area = (quads_t[:, 6] * quads_t[:, 7]).clamp(min=1e-3)
     density = support.sum(1) / area
-    # Face coordinates of each supporting point: along the horizontal axis and up.
-    axis = torch.stack([normal[..., 1], -normal[..., 0], torch.zeros_like(normal[..., 0])], -1)
-    axis = axis / axis.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-    offset = pts - quads_t[:, None, 0:3]
-    u = (offset * axis).sum(-1) + quads_t[:, None, 6] / 2
-    v = offset[..., 2] + quads_t[:, None, 7] / 2
-    coverage = np.zeros(len(quads))
-    for p in range(len(quads)):
-        nu = max(1, int(np.ceil(float(quads_t[p, 6]) / CELL)))
-        nv = max(1, int(np.ceil(float(quads_t[p, 7]) / CELL)))
-        mask = support[p]
-        iu = (u[p, mask] / CELL).long().clamp(0, nu - 1)
-        iv = (v[p, mask] / CELL).long().clamp(0, nv - 1)
-        coverage[p] = len(set((iu * nv + iv).tolist())) / (nu * nv)
+    coverage = quad_point_coverage(pts[:1], nrm[:1], quads_t[None])[0]
     kept = filter_quad_points(pts.float(), nrm.float(), None, quads_t.float(), GMF_FILTER)
     gmf = kept.keep.sum(1).double() / area
-    return density.numpy(), coverage, gmf.numpy()
+    return density.numpy(), coverage.numpy(), gmf.numpy()
+
+
+def on_a_wall_plane(quads: np.ndarray, walls: np.ndarray) -> np.ndarray:
+    """(P, >=8) quads, (G, 8) walls -> (P,) bool: the quad's centre lies within 0.15 m of a
+    wall's plane and inside its width, its normal within 15 degrees of the wall's."""
+    if len(quads) == 0:
+        return np.zeros(0, dtype=bool)
+    normal = walls[:, 3:6] / np.linalg.norm(walls[:, 3:6], axis=1, keepdims=True)  # (G, 3)
+    axis = np.stack([normal[:, 1], -normal[:, 0], np.zeros(len(walls))], axis=1)
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    offset = quads[:, None, 0:3] - walls[None, :, 0:3]  # (P, G, 3)
+    across = np.abs((offset * normal).sum(-1))
+    along = np.abs((offset * axis).sum(-1)) - walls[None, :, 6] / 2
+    quad_normal = quads[:, 3:6] / np.linalg.norm(quads[:, 3:6], axis=1, keepdims=True)
+    cos = np.abs(quad_normal @ normal.T)
+    return ((across < 0.15) & (along < 0) & (cos > np.cos(np.radians(15.0)))).any(axis=1)
 
 
 def auc(values: np.ndarray, positive: np.ndarray) -> float:
@@ -95,10 +108,12 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(
-        "| cell | kept / scan | walls matched | AUC score | AUC density | AUC coverage | "
-        "AUC gmf | F1 at coverage >= " + " / ".join(f"{t:g}" for t in COVERAGE_THRESHOLDS) + " |"
+        "| cell | kept / scan | on a wall | on a wall's plane, not matched | off every wall |"
+        " AUC score | AUC density | AUC coverage | AUC gmf | F1 at coverage >= "
+        + " / ".join(f"{t:g}" for t in COVERAGE_THRESHOLDS)
+        + " | strict F1, the same |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for cell in args.cells:
         checkpoint = cell / "checkpoint.pt"
         weights = "teacher" if checkpoint_has_teacher(checkpoint) else "student"
@@ -106,30 +121,36 @@ def main() -> None:
         scans = validation_scans(read_folder(config.data.val).scans, config.data)
         raw = predict_raw(model, scans, config.model)
         rows, num_gt = [], 0
-        counts = {t: [0, 0] for t in COVERAGE_THRESHOLDS}  # tp, predictions
+        counts = {t: [0, 0, 0] for t in COVERAGE_THRESHOLDS}  # tp, strict tp, predictions
         for scan in scans:
             view = ensure_normals(sample_scan(scan, config.model.num_points, PREDICT_SEED))
             kept = postprocess_quads(raw[scan.scan_id], config.eval)
             tp = match_walls(kept, scan.walls, config.eval.corner_tolerance)
             density, coverage, gmf = support_measures(view.points, view.normals, kept)
-            rows.append(np.stack([kept[:, 8], density, coverage, gmf, tp], axis=1))
+            plane = on_a_wall_plane(kept, scan.walls) & ~tp
+            rows.append(np.stack([kept[:, 8], density, coverage, gmf, tp, plane], axis=1))
             num_gt += len(scan.walls)
             for t in COVERAGE_THRESHOLDS:
                 # The threshold drops quads after the protocol's NMS; a recall a stricter NMS
                 # would recover is not counted.
                 keep = coverage >= t
                 counts[t][0] += int(tp[keep].sum())
-                counts[t][1] += int(keep.sum())
+                counts[t][1] += int(match_walls_strict(kept[keep], scan.walls).sum())
+                counts[t][2] += int(keep.sum())
         table = np.concatenate(rows)
         positive = table[:, 4] > 0
         aucs = [auc(table[:, k], positive) for k in range(4)]
-        f1s = [100 * precision_recall_f1(tp, n, num_gt)[2] for tp, n in counts.values()]
+        f1s = [100 * precision_recall_f1(tp, n, num_gt)[2] for tp, _, n in counts.values()]
+        strict = [100 * precision_recall_f1(tp, n, num_gt)[2] for _, tp, n in counts.values()]
         print(
             f"| {cell.name} ({weights}) | {len(table) / len(scans):.1f} | "
-            f"{100 * positive.mean():.1f} % | "
+            f"{100 * positive.mean():.1f} % | {100 * table[:, 5].mean():.1f} % | "
+            f"{100 * (1 - positive.mean() - table[:, 5].mean()):.1f} % | "
             + " | ".join(f"{a:.2f}" for a in aucs)
             + " | "
             + " / ".join(f"{f:.1f}" for f in f1s)
+            + " | "
+            + " / ".join(f"{f:.1f}" for f in strict)
             + " |",
             flush=True,
         )

@@ -100,6 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="refit the kept walls to the scan's points N times (0: off; default: the job's)",
     )
+    predict.add_argument(
+        "--min-coverage",
+        type=float,
+        default=None,
+        help="drop walls whose face has in-plane points in fewer than this share of its "
+        "0.4 m cells (beyond the protocol; 0: off; default: the job's)",
+    )
     predict.set_defaults(run=_handler("omnipq.training.predict:run_predict"))
 
     evaluate = commands.add_parser("eval", help="predict and score a labelled dataset")
@@ -112,6 +119,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="refit the kept walls to the scan's points N times (0: off; default: the job's)",
+    )
+    evaluate.add_argument(
+        "--min-coverage",
+        type=float,
+        default=None,
+        help="drop walls whose face has in-plane points in fewer than this share of its "
+        "0.4 m cells (beyond the protocol; 0: off; default: the job's)",
     )
     evaluate.add_argument(
         "--weights",

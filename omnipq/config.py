@@ -268,6 +268,10 @@ class EvalConfig:
     # (0: the model's quads as they are). The refit is the GMF filter with the extent rule
     # (training.predict.refine_predictions); the protocol's NMS then runs again.
     refine_steps: int = 0
+    # Beyond the protocol (0: off): drop every kept prediction whose face has points lying in
+    # its plane in fewer than this share of its 0.4 m cells, in the view the model saw
+    # (training.predict.drop_unsupported, omnipq.semi.support.quad_point_coverage).
+    min_coverage: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -491,6 +495,8 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError("semi.gmf_max_label_age must be >= 0 (0: no limit)")
     if config.semi.gmf_refit_steps < 1 or config.semi.gmf_reach < 0:
         raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")
+    if not 0 <= config.eval.min_coverage <= 1:
+        raise ConfigError("eval.min_coverage must be in [0, 1] (0: off)")
     if config.semi.support_weight < 0 or not 0 <= config.semi.support_min_coverage <= 1:
         raise ConfigError(
             "semi.support_weight must be >= 0 and semi.support_min_coverage in [0, 1]"

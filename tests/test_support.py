@@ -149,3 +149,30 @@ def test_the_score_term_is_a_zero_tied_to_the_graph_without_unsupported_proposal
     assert loss.num_unsupported == 0 and float(loss.total.detach()) == 0.0
     loss.total.backward()
     assert torch.equal(logits.grad, torch.zeros_like(logits))
+
+
+def test_the_eval_filter_drops_quads_off_the_walls_and_keeps_the_walls():
+    """eval.min_coverage (beyond the protocol): on synthetic rooms, the GT walls pass and the
+    same walls moved 1 m into the room, where no point lies, are dropped; 0 is a no-op."""
+    from omnipq.config import EvalConfig
+    from omnipq.data.synth import generate_room, scan_rng
+    from omnipq.training.predict import drop_unsupported
+
+    config = EvalConfig(min_coverage=0.3)
+    kept_walls = total_walls = 0
+    for i in range(3):
+        scan = generate_room("scannet", scan_rng(7, i), f"room{i}")
+        walls = scan.walls.astype(np.float64)
+        moved = walls.copy()
+        moved[:, 0:3] += 1.0 * walls[:, 3:6]  # the normals face the room's interior
+        quads = np.concatenate(
+            [np.concatenate([walls, moved]), np.full((2 * len(walls), 1), 0.9)], 1
+        )
+        quads = quads.astype(np.float32)
+        kept = drop_unsupported(scan, quads, config, num_points=4096)
+        assert np.array_equal(drop_unsupported(scan, quads, EvalConfig(), 4096), quads)
+        on_walls = np.isin(kept[:, :8], quads[: len(walls), :8]).all(1)
+        assert on_walls.all(), "a quad 1 m off every wall passed"
+        kept_walls += len(kept)
+        total_walls += len(walls)
+    assert kept_walls >= 0.9 * total_walls, (kept_walls, total_walls)

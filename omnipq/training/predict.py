@@ -94,15 +94,49 @@ def refine_predictions(
     return postprocess_quads(refined, eval_config)
 
 
+def drop_unsupported(
+    scan: Scan, kept: np.ndarray, eval_config: EvalConfig, num_points: int
+) -> np.ndarray:
+    """(P, 9) kept walls -> the ones whose face has in-plane points of the scan in at least
+    ``eval_config.min_coverage`` of its cells (a no-op at 0). The points are the
+    ``num_points`` view the model predicted from (the same FPS sample as
+    :func:`predict_raw`), so the coverage is the one ``semi.support_weight`` trains on."""
+    from omnipq.data.preprocess import ensure_normals, sample_scan
+    from omnipq.semi.support import quad_point_coverage
+
+    if eval_config.min_coverage <= 0 or len(kept) == 0:
+        return kept
+    view = ensure_normals(sample_scan(scan, num_points, PREDICT_SEED))
+    coverage = quad_point_coverage(
+        torch.from_numpy(view.points).double()[None],
+        torch.from_numpy(view.normals).double()[None],
+        torch.from_numpy(np.ascontiguousarray(kept[:, :8])).double()[None],
+    )[0]
+    return kept[coverage.numpy() >= eval_config.min_coverage]
+
+
+def postprocess_scan(
+    scan: Scan,
+    raw: np.ndarray,
+    model_config: ModelConfig,
+    eval_config: EvalConfig,
+    refit: SemiConfig = REFINE_FILTER,
+) -> np.ndarray:
+    """(Q, 9) raw quads of ``scan`` -> (P, 9) walls: the protocol's score threshold and NMS,
+    then the refit (``eval_config.refine_steps`` > 0) and the support filter
+    (``eval_config.min_coverage`` > 0), both beyond the protocol and off by default."""
+    from omnipq.evaluation.metric import postprocess_quads
+
+    kept = refine_predictions(scan, postprocess_quads(raw, eval_config), eval_config, refit)
+    return drop_unsupported(scan, kept, eval_config, model_config.num_points)
+
+
 def predict_scan(
     model: nn.Module, scan: Scan, model_config: ModelConfig, eval_config: EvalConfig
 ) -> np.ndarray:
-    """(P, 9) walls of one scan after NMS and the score threshold (and the refit, when
-    ``eval_config.refine_steps`` > 0), highest score first."""
-    from omnipq.evaluation.metric import postprocess_quads
-
+    """(P, 9) walls of one scan (:func:`postprocess_scan`), highest score first."""
     raw = predict_raw(model, [scan], model_config, batch_size=1)[scan.scan_id]
-    return refine_predictions(scan, postprocess_quads(raw, eval_config), eval_config)
+    return postprocess_scan(scan, raw, model_config, eval_config)
 
 
 def evaluate_model(
@@ -115,17 +149,15 @@ def evaluate_model(
 ) -> EvalResult:
     """The layout metric of ``model`` on the labelled ``scans`` (unlabelled ones are skipped);
     ``refit``: see :func:`refine_predictions`."""
-    from omnipq.evaluation.metric import evaluate_layouts, postprocess_quads
+    from omnipq.evaluation.metric import evaluate_layouts
 
     labelled = [s for s in scans if s.walls is not None]
     if not labelled:
         raise ValueError("evaluate_model: no labelled scans to evaluate on")
     predictions = predict_raw(model, labelled, model_config, batch_size)
-    if eval_config.refine_steps > 0:
+    if eval_config.refine_steps > 0 or eval_config.min_coverage > 0:
         predictions = {
-            s.scan_id: refine_predictions(
-                s, postprocess_quads(predictions[s.scan_id], eval_config), eval_config, refit
-            )
+            s.scan_id: postprocess_scan(s, predictions[s.scan_id], model_config, eval_config, refit)
             for s in labelled
         }
     ground_truth = {s.scan_id: s.walls for s in labelled}
@@ -133,8 +165,8 @@ def evaluate_model(
 
 
 def eval_config_from_args(config: EvalConfig, args: argparse.Namespace) -> EvalConfig:
-    """``--score-threshold`` / ``--nms-iou`` / ``--refine-steps`` override the checkpoint's
-    eval section."""
+    """``--score-threshold`` / ``--nms-iou`` / ``--refine-steps`` / ``--min-coverage``
+    override the checkpoint's eval section."""
     changes = {}
     if getattr(args, "score_threshold", None) is not None:
         changes["score_threshold"] = float(args.score_threshold)
@@ -142,6 +174,8 @@ def eval_config_from_args(config: EvalConfig, args: argparse.Namespace) -> EvalC
         changes["nms_iou"] = float(args.nms_iou)
     if getattr(args, "refine_steps", None) is not None:
         changes["refine_steps"] = int(args.refine_steps)
+    if getattr(args, "min_coverage", None) is not None:
+        changes["min_coverage"] = float(args.min_coverage)
     return dataclasses.replace(config, **changes)
 
 
