@@ -11,7 +11,18 @@ from typing import NamedTuple
 from omnipq.training.records import StepMetrics
 
 # Loss terms exported as ``omnipq_loss{term=...}``.
-LOSS_TERMS = ("loss", "supervised", "score", "center", "normal", "size", "corner", "qmt", "gmf")
+LOSS_TERMS = (
+    "loss",
+    "supervised",
+    "score",
+    "center",
+    "normal",
+    "size",
+    "corner",
+    "qmt",
+    "gmf",
+    "support",
+)
 
 # Buckets (seconds) shared by the latency histograms: data wait, GMF refit, checkpoint.
 LATENCY_BUCKETS = (0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
