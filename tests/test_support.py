@@ -130,7 +130,6 @@ def test_the_score_term_is_the_mean_no_wall_cross_entropy_of_the_unsupported_pro
     p_no_wall = [1 / (1 + math.exp(float(gap[b, q]))) for b, q in chosen]
     assert loss.num_unsupported == 5
     assert float(loss.total.detach()) == pytest.approx(np.mean([-math.log(p) for p in p_no_wall]))
-    assert loss.mean_coverage == pytest.approx(float(coverage[[0, 2]].mean()))
     loss.total.backward()
     touched = logits.grad.abs().sum(-1) > 0
     expected = torch.zeros(3, 5, dtype=torch.bool)

@@ -100,13 +100,11 @@ class SupportScoreLoss(NamedTuple):
     Fields:
         total: scalar, the mean cross-entropy towards "no wall" over the unsupported
             proposals of the selected scenes; a zero tied to the graph when there are none.
-        num_unsupported: (detached) how many proposals took part.
-        mean_coverage: (detached) mean coverage over the selected scenes' proposals.
+        num_unsupported: how many proposals took part.
     """
 
     total: torch.Tensor
     num_unsupported: int
-    mean_coverage: float
 
 
 def unsupported_score_loss(
@@ -129,9 +127,4 @@ def unsupported_score_loss(
     count = unsupported.sum()
     # Multiplying by the mask (not indexing) keeps the graph shape fixed for DDP.
     total = (ce * unsupported).sum() / count.clamp(min=1)
-    selected = coverage[scene_mask]
-    return SupportScoreLoss(
-        total=total,
-        num_unsupported=int(count),
-        mean_coverage=float(selected.mean()) if selected.numel() else 0.0,
-    )
+    return SupportScoreLoss(total=total, num_unsupported=int(count))
