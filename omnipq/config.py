@@ -184,7 +184,7 @@ class LossConfig:
     corner_weight: float = 0.0
 
 
-SEMI_METHODS = ("supervised", "supervised_ema", "qmt", "gmf", "qmt_gmf")
+SEMI_METHODS = ("supervised", "supervised_ema", "qmt", "gmf", "qmt_gmf", "support")
 
 
 def has_teacher(method: str) -> bool:
@@ -195,8 +195,9 @@ def has_teacher(method: str) -> bool:
 def uses_unlabelled(method: str) -> bool:
     """Whether the run reads unlabelled scans and feeds the teacher its own view of them.
     ``supervised_ema`` keeps a teacher but never shows it (or the student) an unlabelled scan:
-    the control that separates the EMA averaging from what the unlabelled scans teach."""
-    return method in ("qmt", "gmf", "qmt_gmf")
+    the control that separates the EMA averaging from what the unlabelled scans teach.
+    ``support`` reads them for the score term of ``semi.support_weight`` alone."""
+    return method in ("qmt", "gmf", "qmt_gmf", "support")
 
 
 def uses_qmt(method: str) -> bool:
@@ -216,7 +217,9 @@ class SemiConfig:
     """Quad Mean Teacher (Sec. III-A) and Gamma Mixture Filtering (Sec. III-B)."""
 
     # supervised | qmt | gmf | qmt_gmf, or supervised_ema: the supervised loss alone with an
-    # EMA teacher that is scored (the control for what the teacher's averaging alone gives).
+    # EMA teacher that is scored (the control for what the teacher's averaging alone gives),
+    # or support: supervised_ema plus the unlabelled scans' support score term alone (an
+    # extension beyond the paper; needs support_weight > 0).
     method: str = "supervised"
     ema_max_momentum: float = 0.999  # momentum = min(1 - 1/(step+1), this)
     qmt_weight: float = 0.05
@@ -497,6 +500,8 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")
     if not 0 <= config.eval.min_coverage <= 1:
         raise ConfigError("eval.min_coverage must be in [0, 1] (0: off)")
+    if config.semi.method == "support" and config.semi.support_weight <= 0:
+        raise ConfigError("semi.method = 'support' needs semi.support_weight > 0")
     if config.semi.support_weight < 0 or not 0 <= config.semi.support_min_coverage <= 1:
         raise ConfigError(
             "semi.support_weight must be >= 0 and semi.support_min_coverage in [0, 1]"

@@ -11,6 +11,7 @@ import torch
 
 from omnipq.config import (
     AugmentConfig,
+    ConfigError,
     DataConfig,
     JobConfig,
     ModelConfig,
@@ -19,6 +20,7 @@ from omnipq.config import (
     TrainConfig,
     model_preset,
     uses_unlabelled,
+    validate_config,
 )
 from omnipq.data.batch import collate_scans
 from omnipq.data.scan import Scan, validate_scan
@@ -221,6 +223,26 @@ def test_the_support_term_adds_its_weighted_value_on_the_unlabelled_scenes_only(
         without.loss + weight * with_support.support, rel=1e-5
     )
     assert with_support.supervised == pytest.approx(without.supervised, rel=1e-6)
+
+
+def test_the_support_method_trains_the_score_term_alone_with_an_ema_teacher():
+    """semi.method = "support" (an extension): unlabelled scans in the batch, no QMT or GMF
+    term, the support term on, the teacher the EMA of the student; without a weight it is
+    a configuration error."""
+    base = tiny_config("support", dropout=0.0)
+    config = replace(base, semi=replace(base.semi, support_weight=0.5))
+    validate_config(config)
+    with pytest.raises(ConfigError, match="support_weight"):
+        validate_config(base)
+    torch.manual_seed(0)
+    state = build_train_state(config, "cpu")
+    stream = stream_for(config, *rooms())
+    metrics = train_step(state, next(stream), config, None, None, step_generator(0, 0))
+    assert metrics.num_unlabelled == 2 and metrics.support > 0
+    assert metrics.qmt == 0 and metrics.gmf == 0 and metrics.pseudo_labels_requested == 0
+    assert metrics.loss == pytest.approx(metrics.supervised + 0.5 * metrics.support, rel=1e-5)
+    for t, p in zip(state.teacher.parameters(), state.student.parameters(), strict=True):
+        torch.testing.assert_close(t, p)  # momentum 0 at step 0: the teacher is the student
 
 
 @pytest.mark.parametrize("plain", [False, True])

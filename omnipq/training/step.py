@@ -26,7 +26,7 @@ import time
 import numpy as np
 import torch
 
-from omnipq.config import JobConfig, uses_gmf, uses_qmt, uses_unlabelled
+from omnipq.config import JobConfig, uses_gmf, uses_qmt
 from omnipq.data.batch import Batch
 from omnipq.geometry.transforms import (
     SceneTransform,
@@ -223,7 +223,8 @@ def train_step(
 
     qmt_value = qmt_weight = distance = gmf_value = support_value = 0.0
     requested = accepted = missed = unsupported = 0
-    if uses_unlabelled(method):
+    # The teacher's predictions feed QMT and GMF; the support term reads the student alone.
+    if uses_qmt(method) or uses_gmf(method):
         if state.teacher is None:
             raise ValueError(f"semi.method = {method!r} needs a teacher, the train state has none")
         if inputs.teacher_view is None:
@@ -271,23 +272,23 @@ def train_step(
             total = total + semi.gmf_weight * gmf
             gmf_value = float(gmf.detach())
 
-        if semi.support_weight > 0:
-            if student_batch.normals is None:
-                raise ValueError("semi.support_weight > 0 needs point normals in the batch")
-            unlabelled_scenes = ~student_batch.labelled  # (B,)
-            # Labelled scenes have their score targets already; only the others are measured.
-            coverage = torch.ones_like(output.final.quadness.detach())  # (B, Q)
-            coverage[unlabelled_scenes] = quad_point_coverage(
-                student_batch.points[unlabelled_scenes],
-                student_batch.normals[unlabelled_scenes],
-                output.final.as_quads()[unlabelled_scenes],
-            )  # in this step's frame, like the points
-            support = unsupported_score_loss(
-                output.final.score_logits, coverage, unlabelled_scenes, semi.support_min_coverage
-            )
-            total = total + semi.support_weight * support.total
-            support_value = float(support.total.detach())
-            unsupported = support.num_unsupported
+    if semi.support_weight > 0:
+        if student_batch.normals is None:
+            raise ValueError("semi.support_weight > 0 needs point normals in the batch")
+        unlabelled_scenes = ~student_batch.labelled  # (B,)
+        # Labelled scenes have their score targets already; only the others are measured.
+        coverage = torch.ones_like(output.final.quadness.detach())  # (B, Q)
+        coverage[unlabelled_scenes] = quad_point_coverage(
+            student_batch.points[unlabelled_scenes],
+            student_batch.normals[unlabelled_scenes],
+            output.final.as_quads()[unlabelled_scenes],
+        )  # in this step's frame, like the points
+        support = unsupported_score_loss(
+            output.final.score_logits, coverage, unlabelled_scenes, semi.support_min_coverage
+        )
+        total = total + semi.support_weight * support.total
+        support_value = float(support.total.detach())
+        unsupported = support.num_unsupported
 
     state.optimizer.zero_grad(set_to_none=True)
     total.backward()
