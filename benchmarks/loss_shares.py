@@ -3,7 +3,8 @@
 Reads the train records of each cell's ``metrics.jsonl`` and prints, over the last
 ``--last`` logged steps, the mean supervised loss, the weighted QMT term
 (``qmt_weight * qmt``, the ramp-up included) and the weighted GMF term
-(``semi.gmf_weight * gmf``), each as a share of the total.
+(``semi.gmf_weight * gmf``), and the weighted support term of the extension
+(``semi.support_weight * support``, 0 without it), each as a share of the total.
 
     .venv/bin/python benchmarks/loss_shares.py benchmarks/results/long10/cells/semi-qmt_gmf-p0.1-s*
 """
@@ -24,13 +25,17 @@ def shares(cell: Path, last: int) -> dict[str, float]:
     supervised = np.mean([r["supervised"] for r in rows])
     qmt = np.mean([r.get("qmt_weight", 0.0) * r.get("qmt", 0.0) for r in rows])
     gmf = np.mean([config["semi"]["gmf_weight"] * r.get("gmf", 0.0) for r in rows])
-    total = supervised + qmt + gmf
+    support_weight = config["semi"].get("support_weight", 0.0)
+    support = np.mean([support_weight * r.get("support", 0.0) for r in rows])
+    total = supervised + qmt + gmf + support
     return {
         "supervised": supervised,
         "qmt_weighted": qmt,
         "gmf_weighted": gmf,
+        "support_weighted": support,
         "qmt_share": qmt / total,
         "gmf_share": gmf / total,
+        "support_share": support / total,
     }
 
 
@@ -39,14 +44,18 @@ def main() -> None:
     parser.add_argument("cells", nargs="+", type=Path)
     parser.add_argument("--last", type=int, default=10, help="logged steps to average")
     args = parser.parse_args()
-    print("| cell | supervised | QMT (weighted) | GMF (weighted) | QMT share | GMF share |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| cell | supervised | QMT (weighted) | GMF (weighted) | support (weighted) | "
+        "QMT share | GMF share | support share |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for cell in args.cells:
         s = shares(cell, args.last)
         print(
             f"| {cell.name} | {s['supervised']:.3f} | {s['qmt_weighted']:.4f} | "
-            f"{s['gmf_weighted']:.5f} | {100 * s['qmt_share']:.2f} % | "
-            f"{100 * s['gmf_share']:.3f} % |"
+            f"{s['gmf_weighted']:.5f} | {s['support_weighted']:.4f} | "
+            f"{100 * s['qmt_share']:.2f} % | {100 * s['gmf_share']:.3f} % | "
+            f"{100 * s['support_share']:.2f} % |"
         )
 
 
