@@ -55,6 +55,10 @@ SECTIONS = [
         "The omni row with GMF's mixture on 1024 candidates (grid omni_1000_cand1024)",
     ),
     (
+        "omni_1000_support/semi",
+        "An extension: the omni row with the support score term (grid omni_1000_support)",
+    ),
+    (
         "omni_1000_grow_best/semi",
         "The omni row with the best pick and the grown refit (grid omni_1000_grow_best)",
     ),
