@@ -343,3 +343,40 @@ def test_refit_puts_shortened_predictions_back_on_their_walls():
     assert all(np.array_equal(off[k], shortened[k]) for k in off)
     assert before.recall == 0 and after.recall > 0.45, (before, after)
     assert after.precision > 0.45
+
+
+def test_the_support_filter_keeps_exactly_the_quads_covered_enough(dataset, tmp_path):
+    """eval.min_coverage (beyond the protocol): the kept walls are the protocol's walls whose
+    coverage in the model's view is at least C, in order (predict_scan and evaluate_model
+    both post-process through postprocess_scan)."""
+    from omnipq.data.preprocess import ensure_normals, sample_scan
+    from omnipq.semi.support import quad_point_coverage
+    from omnipq.training.predict import PREDICT_SEED, eval_config_from_args, postprocess_scan
+
+    config = job(dataset, tmp_path, "supervised")
+    loose = EvalConfig()
+    args = argparse.Namespace(
+        score_threshold=None, nms_iou=None, refine_steps=None, min_coverage=0.3
+    )
+    strict = eval_config_from_args(loose, args)
+    assert strict.min_coverage == 0.3
+    scans = read_folder(str(dataset["val"])).scans
+    num_dropped = num_kept = 0
+    for scan in scans:
+        # Raw quads: the walls, and the walls moved 0.8 m into the room, where no point lies.
+        walls = scan.walls.astype(np.float64)
+        moved = walls.copy()
+        moved[:, 0:3] += 0.8 * walls[:, 3:6]
+        raw = np.concatenate([np.concatenate([walls, moved]), np.full((2 * len(walls), 1), 0.9)], 1)
+        everything = postprocess_scan(scan, raw.astype(np.float32), config.model, loose)
+        kept = postprocess_scan(scan, raw.astype(np.float32), config.model, strict)
+        view = ensure_normals(sample_scan(scan, config.model.num_points, PREDICT_SEED))
+        coverage = quad_point_coverage(
+            torch.from_numpy(view.points).double()[None],
+            torch.from_numpy(view.normals).double()[None],
+            torch.from_numpy(everything[:, :8]).double()[None],
+        )[0].numpy()
+        np.testing.assert_array_equal(kept, everything[coverage >= 0.3])
+        num_dropped += len(everything) - len(kept)
+        num_kept += len(kept)
+    assert num_dropped > 0 and num_kept > 0, (num_dropped, num_kept)
