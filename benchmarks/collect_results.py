@@ -55,6 +55,10 @@ SECTIONS = [
         "The omni row with GMF's mixture on 1024 candidates (grid omni_1000_cand1024)",
     ),
     (
+        "long10_1000_support/semi",
+        "An extension: the 10 % row with the support score term (grid long10_1000_support)",
+    ),
+    (
         "omni_1000_support/semi",
         "An extension: the omni row with the support score term (grid omni_1000_support)",
     ),
