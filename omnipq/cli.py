@@ -35,6 +35,26 @@ def _handler(dotted: str):
     return run
 
 
+def _add_postprocess_arguments(parser: argparse.ArgumentParser) -> None:
+    """The eval-section overrides ``predict`` and ``eval`` share
+    (training.predict.eval_config_from_args reads them)."""
+    parser.add_argument("--score-threshold", type=float, default=None)
+    parser.add_argument("--nms-iou", type=float, default=None)
+    parser.add_argument(
+        "--refine-steps",
+        type=int,
+        default=None,
+        help="refit the kept walls to the scan's points N times (0: off; default: the job's)",
+    )
+    parser.add_argument(
+        "--min-coverage",
+        type=float,
+        default=None,
+        help="drop walls whose face has in-plane points in fewer than this share of its "
+        "0.4 m cells (beyond the protocol; 0: off; default: the job's)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="omnipq", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -92,41 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--checkpoint", required=True)
     predict.add_argument("--input", required=True, help="npz/ply/pcd file or a folder of them")
     predict.add_argument("--output", required=True, help="predictions JSON")
-    predict.add_argument("--score-threshold", type=float, default=None)
-    predict.add_argument("--nms-iou", type=float, default=None)
-    predict.add_argument(
-        "--refine-steps",
-        type=int,
-        default=None,
-        help="refit the kept walls to the scan's points N times (0: off; default: the job's)",
-    )
-    predict.add_argument(
-        "--min-coverage",
-        type=float,
-        default=None,
-        help="drop walls whose face has in-plane points in fewer than this share of its "
-        "0.4 m cells (beyond the protocol; 0: off; default: the job's)",
-    )
+    _add_postprocess_arguments(predict)
     predict.set_defaults(run=_handler("omnipq.training.predict:run_predict"))
 
     evaluate = commands.add_parser("eval", help="predict and score a labelled dataset")
     evaluate.add_argument("--checkpoint", required=True)
     evaluate.add_argument("--data", required=True)
-    evaluate.add_argument("--score-threshold", type=float, default=None)
-    evaluate.add_argument("--nms-iou", type=float, default=None)
-    evaluate.add_argument(
-        "--refine-steps",
-        type=int,
-        default=None,
-        help="refit the kept walls to the scan's points N times (0: off; default: the job's)",
-    )
-    evaluate.add_argument(
-        "--min-coverage",
-        type=float,
-        default=None,
-        help="drop walls whose face has in-plane points in fewer than this share of its "
-        "0.4 m cells (beyond the protocol; 0: off; default: the job's)",
-    )
+    _add_postprocess_arguments(evaluate)
     evaluate.add_argument(
         "--weights",
         choices=("auto", "student", "teacher"),
