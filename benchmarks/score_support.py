@@ -34,8 +34,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from omnipq.config import SemiConfig
-from omnipq.data.preprocess import ensure_normals, sample_scan
+from omnipq.config import JobConfig, SemiConfig
+from omnipq.data.preprocess import ensure_normals
+from omnipq.data.scan import Scan
 from omnipq.data.store import read_folder
 from omnipq.evaluation.metric import (
     match_walls,
@@ -43,15 +44,12 @@ from omnipq.evaluation.metric import (
     postprocess_quads,
     precision_recall_f1,
 )
-from omnipq.semi.gmf import filter_quad_points, hybrid_point_quad_metric
-from omnipq.semi.support import (
-    SUPPORT_NORMAL_ANGLE_DEG,
-    SUPPORT_PLANE_DISTANCE,
-    quad_point_coverage,
-)
+from omnipq.experiments.grid import PRETRAIN_WEIGHTS
+from omnipq.semi.gmf import filter_quad_points
+from omnipq.semi.support import quad_point_support
 from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
-from omnipq.training.data import validation_scans
-from omnipq.training.predict import PREDICT_SEED, predict_raw
+from omnipq.training.data import split_labelled, validation_scans
+from omnipq.training.predict import predict_views
 
 COVERAGE_THRESHOLDS = (0.0, 0.2, 0.4, 0.6, 0.8)
 GMF_FILTER = SemiConfig(gmf_num_candidates=1024)
@@ -64,14 +62,10 @@ def support_measures(points: np.ndarray, normals: np.ndarray, quads: np.ndarray)
     quads_t = torch.from_numpy(np.ascontiguousarray(quads[:, :8])).double()
     pts = torch.from_numpy(points).double()[None].expand(len(quads), -1, -1)
     nrm = torch.from_numpy(normals).double()[None].expand(len(quads), -1, -1)
-    metric = hybrid_point_quad_metric(pts, nrm, quads_t)
-    normal = quads_t[:, None, 3:6] / quads_t[:, None, 3:6].norm(dim=-1, keepdim=True)
-    cos = (nrm * normal).sum(-1).abs()
-    support = (metric.perpendicular < SUPPORT_PLANE_DISTANCE) & (metric.out_of_quad == 0)
-    support &= cos > np.cos(np.radians(SUPPORT_NORMAL_ANGLE_DEG))
+    support = quad_point_support(pts[:1], nrm[:1], quads_t[None])
     area = (quads_t[:, 6] * quads_t[:, 7]).clamp(min=1e-3)
-    density = support.sum(1) / area
-    coverage = quad_point_coverage(pts[:1], nrm[:1], quads_t[None])[0]
+    density = support.supports[0].sum(1) / area
+    coverage = support.coverage[0]
     kept = filter_quad_points(pts.float(), nrm.float(), None, quads_t.float(), GMF_FILTER)
     gmf = kept.keep.sum(1).double() / area
     return density.numpy(), coverage.numpy(), gmf.numpy()
@@ -102,58 +96,91 @@ def auc(values: np.ndarray, positive: np.ndarray) -> float:
     return float(greater / (len(pos) * len(neg)))
 
 
+def cell_checkpoint(cell: Path) -> Path:
+    """A cell's checkpoint, or the weights a finished pretraining keeps instead."""
+    checkpoint = cell / "checkpoint.pt"
+    return checkpoint if checkpoint.exists() else cell / PRETRAIN_WEIGHTS
+
+
+def scored_scans(config: JobConfig, which: str, folder: str | None) -> list[Scan]:
+    """The labelled scans a cell is scored on: ``val`` (its val split, or ``folder``) or
+    ``labelled`` (the labelled share of its training rooms, all a user has walls for)."""
+    if which == "labelled":
+        labelled, _ = split_labelled(
+            read_folder(config.data.train).scans, config.data.labelled_fraction
+        )
+        return validation_scans(labelled, config.data)
+    return validation_scans(read_folder(folder or config.data.val).scans, config.data)
+
+
+def score_cell(cell: Path, which: str, folder: str | None, thresholds: list[float]) -> str:
+    """One table row: the kinds of kept quads, the AUCs, the F1 at each coverage threshold."""
+    checkpoint = cell_checkpoint(cell)
+    weights = "teacher" if checkpoint_has_teacher(checkpoint) else "student"
+    model, config = load_model_for_inference(checkpoint, "cpu", weights)
+    scans = scored_scans(config, which, folder)
+    views = predict_views(model, scans, config.model)
+    rows, num_gt = [], 0
+    counts = {t: [0, 0, 0] for t in thresholds}  # tp, strict tp, predictions
+    for scan in scans:
+        raw, view = views[scan.scan_id]
+        view = ensure_normals(view)
+        kept = postprocess_quads(raw, config.eval)
+        tp = match_walls(kept, scan.walls, config.eval.corner_tolerance)
+        density, coverage, gmf = support_measures(view.points, view.normals, kept)
+        plane = on_a_wall_plane(kept, scan.walls) & ~tp
+        rows.append(np.stack([kept[:, 8], density, coverage, gmf, tp, plane], axis=1))
+        num_gt += len(scan.walls)
+        for t in thresholds:
+            # The threshold drops quads after the protocol's NMS; a recall a stricter NMS
+            # would recover is not counted.
+            keep = coverage >= t
+            counts[t][0] += int(tp[keep].sum())
+            counts[t][1] += int(match_walls_strict(kept[keep], scan.walls).sum())
+            counts[t][2] += int(keep.sum())
+    table = np.concatenate(rows)
+    positive = table[:, 4] > 0
+    aucs = [auc(table[:, k], positive) for k in range(4)]
+    f1s = [100 * precision_recall_f1(tp, n, num_gt)[2] for tp, _, n in counts.values()]
+    strict = [100 * precision_recall_f1(tp, n, num_gt)[2] for _, tp, n in counts.values()]
+    best = int(np.argmax(f1s))  # the first of equals: the loosest filter
+    return (
+        f"| {cell.name} ({weights}) | {len(table) / len(scans):.1f} | "
+        f"{100 * positive.mean():.1f} % | {100 * table[:, 5].mean():.1f} % | "
+        f"{100 * (1 - positive.mean() - table[:, 5].mean()):.1f} % | "
+        + " | ".join(f"{a:.2f}" for a in aucs)
+        + " | "
+        + " / ".join(f"{f:.1f}" for f in f1s)
+        + " | "
+        + " / ".join(f"{f:.1f}" for f in strict)
+        + f" | {thresholds[best]:g} ({f1s[best]:.1f}) |"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("cells", nargs="+", type=Path, help="cell folders with checkpoint.pt")
+    parser.add_argument(
+        "cells", nargs="+", type=Path, help="cell folders with checkpoint.pt or weights.pt"
+    )
+    parser.add_argument(
+        "--scans",
+        choices=("val", "labelled"),
+        default="val",
+        help="score on the val split, or on the cell's labelled training rooms",
+    )
+    parser.add_argument("--val", default=None, help="a labelled folder instead of the val split")
+    parser.add_argument("--thresholds", type=float, nargs="+", default=list(COVERAGE_THRESHOLDS))
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(
         "| cell | kept / scan | on a wall | on a wall's plane, not matched | off every wall |"
         " AUC score | AUC density | AUC coverage | AUC gmf | F1 at coverage >= "
-        + " / ".join(f"{t:g}" for t in COVERAGE_THRESHOLDS)
-        + " | strict F1, the same |"
+        + " / ".join(f"{t:g}" for t in args.thresholds)
+        + " | strict F1, the same | best coverage (F1) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for cell in args.cells:
-        checkpoint = cell / "checkpoint.pt"
-        weights = "teacher" if checkpoint_has_teacher(checkpoint) else "student"
-        model, config = load_model_for_inference(checkpoint, "cpu", weights)
-        scans = validation_scans(read_folder(config.data.val).scans, config.data)
-        raw = predict_raw(model, scans, config.model)
-        rows, num_gt = [], 0
-        counts = {t: [0, 0, 0] for t in COVERAGE_THRESHOLDS}  # tp, strict tp, predictions
-        for scan in scans:
-            view = ensure_normals(sample_scan(scan, config.model.num_points, PREDICT_SEED))
-            kept = postprocess_quads(raw[scan.scan_id], config.eval)
-            tp = match_walls(kept, scan.walls, config.eval.corner_tolerance)
-            density, coverage, gmf = support_measures(view.points, view.normals, kept)
-            plane = on_a_wall_plane(kept, scan.walls) & ~tp
-            rows.append(np.stack([kept[:, 8], density, coverage, gmf, tp, plane], axis=1))
-            num_gt += len(scan.walls)
-            for t in COVERAGE_THRESHOLDS:
-                # The threshold drops quads after the protocol's NMS; a recall a stricter NMS
-                # would recover is not counted.
-                keep = coverage >= t
-                counts[t][0] += int(tp[keep].sum())
-                counts[t][1] += int(match_walls_strict(kept[keep], scan.walls).sum())
-                counts[t][2] += int(keep.sum())
-        table = np.concatenate(rows)
-        positive = table[:, 4] > 0
-        aucs = [auc(table[:, k], positive) for k in range(4)]
-        f1s = [100 * precision_recall_f1(tp, n, num_gt)[2] for tp, _, n in counts.values()]
-        strict = [100 * precision_recall_f1(tp, n, num_gt)[2] for _, tp, n in counts.values()]
-        print(
-            f"| {cell.name} ({weights}) | {len(table) / len(scans):.1f} | "
-            f"{100 * positive.mean():.1f} % | {100 * table[:, 5].mean():.1f} % | "
-            f"{100 * (1 - positive.mean() - table[:, 5].mean()):.1f} % | "
-            + " | ".join(f"{a:.2f}" for a in aucs)
-            + " | "
-            + " / ".join(f"{f:.1f}" for f in f1s)
-            + " | "
-            + " / ".join(f"{f:.1f}" for f in strict)
-            + " |",
-            flush=True,
-        )
+        print(score_cell(cell, args.scans, args.val, args.thresholds), flush=True)
 
 
 if __name__ == "__main__":

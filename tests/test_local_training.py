@@ -368,9 +368,10 @@ def test_the_support_filter_keeps_exactly_the_quads_covered_enough(dataset, tmp_
         moved = walls.copy()
         moved[:, 0:3] += 0.8 * walls[:, 3:6]
         raw = np.concatenate([np.concatenate([walls, moved]), np.full((2 * len(walls), 1), 0.9)], 1)
-        everything = postprocess_scan(scan, raw.astype(np.float32), config.model, loose)
-        kept = postprocess_scan(scan, raw.astype(np.float32), config.model, strict)
-        view = ensure_normals(sample_scan(scan, config.model.num_points, PREDICT_SEED))
+        view = sample_scan(scan, config.model.num_points, PREDICT_SEED)
+        everything = postprocess_scan(scan, raw.astype(np.float32), view, loose)
+        kept = postprocess_scan(scan, raw.astype(np.float32), view, strict)
+        view = ensure_normals(view)
         coverage = quad_point_coverage(
             torch.from_numpy(view.points).double()[None],
             torch.from_numpy(view.normals).double()[None],

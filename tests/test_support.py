@@ -154,8 +154,9 @@ def test_the_eval_filter_drops_quads_off_the_walls_and_keeps_the_walls():
     """eval.min_coverage (beyond the protocol): on synthetic rooms, the GT walls pass and the
     same walls moved 1 m into the room, where no point lies, are dropped; 0 is a no-op."""
     from omnipq.config import EvalConfig
+    from omnipq.data.preprocess import sample_scan
     from omnipq.data.synth import generate_room, scan_rng
-    from omnipq.training.predict import drop_unsupported
+    from omnipq.training.predict import PREDICT_SEED, drop_unsupported
 
     config = EvalConfig(min_coverage=0.3)
     kept_walls = total_walls = 0
@@ -168,8 +169,9 @@ def test_the_eval_filter_drops_quads_off_the_walls_and_keeps_the_walls():
             [np.concatenate([walls, moved]), np.full((2 * len(walls), 1), 0.9)], 1
         )
         quads = quads.astype(np.float32)
-        kept = drop_unsupported(scan, quads, config, num_points=4096)
-        assert np.array_equal(drop_unsupported(scan, quads, EvalConfig(), 4096), quads)
+        view = sample_scan(scan, 4096, PREDICT_SEED)
+        kept = drop_unsupported(view, quads, config)
+        assert np.array_equal(drop_unsupported(view, quads, EvalConfig()), quads)
         on_walls = np.isin(kept[:, :8], quads[: len(walls), :8]).all(1)
         assert on_walls.all(), "a quad 1 m off every wall passed"
         kept_walls += len(kept)

@@ -36,15 +36,28 @@ _MAX_CELLS_U = 32
 _MAX_CELLS_V = 16
 
 
-def quad_point_coverage(
+class QuadSupport(NamedTuple):
+    """The points behind each quad.
+
+    Fields:
+        supports: (B, Q, N) bool, point n lies in quad q's plane and inside its face, with
+            its normal aligned with the quad's.
+        coverage: (B, Q) the share of the quad's face cells that hold a supporting point.
+    """
+
+    supports: torch.Tensor
+    coverage: torch.Tensor
+
+
+def quad_point_support(
     points: torch.Tensor,
     normals: torch.Tensor,
     quads: torch.Tensor,
     plane_distance: float = SUPPORT_PLANE_DISTANCE,
     normal_angle_deg: float = SUPPORT_NORMAL_ANGLE_DEG,
     cell: float = SUPPORT_CELL,
-) -> torch.Tensor:
-    """The share of each quad's face cells that hold a point lying in the quad's plane.
+) -> QuadSupport:
+    """Which points support each quad, and the share of its face cells they cover.
 
     Args:
         points: (B, N, 3) scan points (padding by repetition is harmless).
@@ -52,7 +65,7 @@ def quad_point_coverage(
         quads: (B, Q, >=8) ``[c, n, w, h, ...]``, vertical quads (the face spans the
             horizontal axis ``n x z`` and ``z``).
     Returns:
-        (B, Q) coverage in [0, 1], no gradient.
+        :class:`QuadSupport`, no gradient; coverage in [0, 1].
     """
     with torch.no_grad():
         quads = quads[..., :8].to(points.dtype)
@@ -91,7 +104,16 @@ def quad_point_coverage(
         index = torch.where(supports, iu * _MAX_CELLS_V + iv, torch.full_like(iu, num_cells))
         occupied = torch.zeros((*index.shape[:2], num_cells + 1), dtype=torch.bool)
         occupied = occupied.to(points.device).scatter_(-1, index, True)[..., :num_cells]
-        return occupied.sum(-1).to(points.dtype) / (num_u * num_v).to(points.dtype)
+        coverage = occupied.sum(-1).to(points.dtype) / (num_u * num_v).to(points.dtype)
+        return QuadSupport(supports=supports, coverage=coverage)
+
+
+def quad_point_coverage(
+    points: torch.Tensor, normals: torch.Tensor, quads: torch.Tensor
+) -> torch.Tensor:
+    """(B, N, 3) points, (B, N, 3) normals, (B, Q, >=8) quads -> (B, Q) the share of each
+    quad's face cells holding a point in its plane (:func:`quad_point_support`)."""
+    return quad_point_support(points, normals, quads).coverage
 
 
 class SupportScoreLoss(NamedTuple):

@@ -40,19 +40,17 @@ def _device_of(model: nn.Module) -> torch.device:
 
 
 @torch.no_grad()
-def predict_raw(
+def predict_views(
     model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int = 4
-) -> dict[str, np.ndarray]:
-    """scan_id -> (Q, 9) raw final-head quads ``[c, n, w, h, score]`` (before NMS).
-
-    Each scan is first sampled to ``model_config.num_points`` with a fixed seed.
-    """
+) -> dict[str, tuple[np.ndarray, Scan]]:
+    """scan_id -> ((Q, 9) raw final-head quads ``[c, n, w, h, score]`` before NMS, the
+    ``model_config.num_points`` view they were predicted from, sampled with a fixed seed)."""
     from omnipq.data.preprocess import sample_scan
 
     was_training = model.training
     model.eval()
     device = _device_of(model)
-    out: dict[str, np.ndarray] = {}
+    out: dict[str, tuple[np.ndarray, Scan]] = {}
     try:
         for start in range(0, len(scans), batch_size):
             chunk = [
@@ -61,11 +59,19 @@ def predict_raw(
             ]
             batch = collate_scans(chunk)
             quads = model(batch.points.to(device)).final.as_quads()  # (B, Q, 9)
-            for scan_id, q in zip(batch.scan_ids, quads.cpu().numpy(), strict=True):
-                out[scan_id] = q
+            for view, q in zip(chunk, quads.cpu().numpy(), strict=True):
+                out[view.scan_id] = (q, view)
     finally:
         model.train(was_training)
     return out
+
+
+def predict_raw(
+    model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int = 4
+) -> dict[str, np.ndarray]:
+    """scan_id -> (Q, 9) raw final-head quads (:func:`predict_views` without the views)."""
+    views = predict_views(model, scans, model_config, batch_size)
+    return {scan_id: quads for scan_id, (quads, _) in views.items()}
 
 
 def refine_predictions(
@@ -94,19 +100,17 @@ def refine_predictions(
     return postprocess_quads(refined, eval_config)
 
 
-def drop_unsupported(
-    scan: Scan, kept: np.ndarray, eval_config: EvalConfig, num_points: int
-) -> np.ndarray:
-    """(P, 9) kept walls -> the ones whose face has in-plane points of the scan in at least
-    ``eval_config.min_coverage`` of its cells (a no-op at 0). The points are the
-    ``num_points`` view the model predicted from (the same FPS sample as
-    :func:`predict_raw`), so the coverage is the one ``semi.support_weight`` trains on."""
-    from omnipq.data.preprocess import ensure_normals, sample_scan
+def drop_unsupported(view: Scan, kept: np.ndarray, eval_config: EvalConfig) -> np.ndarray:
+    """(P, 9) kept walls -> the ones whose face has in-plane points of ``view`` in at least
+    ``eval_config.min_coverage`` of its cells (a no-op at 0). ``view`` is the sample the
+    model predicted from (:func:`predict_views`), so the coverage is the one
+    ``semi.support_weight`` trains on."""
+    from omnipq.data.preprocess import ensure_normals
     from omnipq.semi.support import quad_point_coverage
 
     if eval_config.min_coverage <= 0 or len(kept) == 0:
         return kept
-    view = ensure_normals(sample_scan(scan, num_points, PREDICT_SEED))
+    view = ensure_normals(view)
     coverage = quad_point_coverage(
         torch.from_numpy(view.points).double()[None],
         torch.from_numpy(view.normals).double()[None],
@@ -118,25 +122,26 @@ def drop_unsupported(
 def postprocess_scan(
     scan: Scan,
     raw: np.ndarray,
-    model_config: ModelConfig,
+    view: Scan,
     eval_config: EvalConfig,
     refit: SemiConfig = REFINE_FILTER,
 ) -> np.ndarray:
-    """(Q, 9) raw quads of ``scan`` -> (P, 9) walls: the protocol's score threshold and NMS,
-    then the refit (``eval_config.refine_steps`` > 0) and the support filter
-    (``eval_config.min_coverage`` > 0), both beyond the protocol and off by default."""
+    """(Q, 9) raw quads of ``scan``, predicted from ``view`` -> (P, 9) walls: the protocol's
+    score threshold and NMS, then the refit to the whole scan (``eval_config.refine_steps``
+    > 0) and the support filter on the view (``eval_config.min_coverage`` > 0), both beyond
+    the protocol and off by default."""
     from omnipq.evaluation.metric import postprocess_quads
 
     kept = refine_predictions(scan, postprocess_quads(raw, eval_config), eval_config, refit)
-    return drop_unsupported(scan, kept, eval_config, model_config.num_points)
+    return drop_unsupported(view, kept, eval_config)
 
 
 def predict_scan(
     model: nn.Module, scan: Scan, model_config: ModelConfig, eval_config: EvalConfig
 ) -> np.ndarray:
     """(P, 9) walls of one scan (:func:`postprocess_scan`), highest score first."""
-    raw = predict_raw(model, [scan], model_config, batch_size=1)[scan.scan_id]
-    return postprocess_scan(scan, raw, model_config, eval_config)
+    raw, view = predict_views(model, [scan], model_config, batch_size=1)[scan.scan_id]
+    return postprocess_scan(scan, raw, view, eval_config)
 
 
 def evaluate_model(
@@ -154,12 +159,13 @@ def evaluate_model(
     labelled = [s for s in scans if s.walls is not None]
     if not labelled:
         raise ValueError("evaluate_model: no labelled scans to evaluate on")
-    predictions = predict_raw(model, labelled, model_config, batch_size)
     if eval_config.refine_steps > 0 or eval_config.min_coverage > 0:
+        views = predict_views(model, labelled, model_config, batch_size)
         predictions = {
-            s.scan_id: postprocess_scan(s, predictions[s.scan_id], model_config, eval_config, refit)
-            for s in labelled
+            s.scan_id: postprocess_scan(s, *views[s.scan_id], eval_config, refit) for s in labelled
         }
+    else:
+        predictions = predict_raw(model, labelled, model_config, batch_size)
     ground_truth = {s.scan_id: s.walls for s in labelled}
     return evaluate_layouts(predictions, ground_truth, eval_config)
 
