@@ -257,6 +257,10 @@ class SemiConfig:
     # support_min_coverage of its 0.4 m cells are trained towards "no wall" with this weight.
     support_weight: float = 0.0
     support_min_coverage: float = 0.5
+    # > 0: proposals the student keeps (wall probability > 0.5) covered in at least this share
+    # of their cells are held at "wall" by the same term, so that the push on the unsupported
+    # ones does not lower the walls it finds (0: off).
+    support_keep_coverage: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -505,6 +509,12 @@ def validate_config(config: JobConfig) -> None:
     if config.semi.support_weight < 0 or not 0 <= config.semi.support_min_coverage <= 1:
         raise ConfigError(
             "semi.support_weight must be >= 0 and semi.support_min_coverage in [0, 1]"
+        )
+    keep = config.semi.support_keep_coverage
+    if keep != 0 and not config.semi.support_min_coverage <= keep <= 1:
+        raise ConfigError(
+            "semi.support_keep_coverage must be 0 (off) or in [support_min_coverage, 1], "
+            f"got {keep}"
         )
     if config.semi.gmf_filter not in ("mixture", "fixed"):
         raise ConfigError(

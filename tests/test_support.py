@@ -142,6 +142,39 @@ def test_the_score_term_is_the_mean_no_wall_cross_entropy_of_the_unsupported_pro
         assert torch.softmax(stepped[b, q], -1)[1] < torch.softmax(logits[b, q].detach(), -1)[1]
 
 
+def test_the_keep_anchor_holds_kept_supported_proposals_at_wall_in_the_same_mean():
+    """semi.support_keep_coverage: proposals with coverage >= keep and a wall probability
+    above 0.5 add their "wall" cross-entropy to the mean; a supported proposal the student
+    does not keep, one between the two thresholds and a labelled scene's are untouched."""
+    logits = torch.tensor(
+        [
+            [[0.0, 2.0], [1.0, -1.0], [0.0, 3.0], [0.0, -4.0]],
+            [[0.0, 5.0], [0.0, 5.0], [0, 0], [0, 0]],
+        ],
+        dtype=torch.float64,
+        requires_grad=True,
+    )
+    coverage = torch.tensor([[0.9, 0.9, 0.55, 0.1], [0.9, 0.1, 0.9, 0.9]], dtype=torch.float64)
+    scenes = torch.tensor([True, False])
+    loss = unsupported_score_loss(logits, coverage, scenes, min_coverage=0.5, keep_coverage=0.8)
+    # (0, 0): kept and covered -> "wall"; (0, 1): covered but not kept; (0, 2): between the
+    # thresholds; (0, 3): unsupported -> "no wall"; scene 1 is labelled.
+    expected = np.mean([math.log1p(math.exp(-2.0)), math.log1p(math.exp(-4.0))])
+    assert (loss.num_unsupported, loss.num_supported) == (1, 1)
+    assert float(loss.total.detach()) == pytest.approx(expected)
+    loss.total.backward()
+    touched = logits.grad.abs().sum(-1) > 0
+    assert touched.tolist() == [[True, False, False, True], [False, False, False, False]]
+    # Descending it raises the kept wall's probability and lowers the unsupported one's.
+    stepped = torch.softmax((logits - logits.grad).detach(), -1)[..., 1]
+    before = torch.softmax(logits.detach(), -1)[..., 1]
+    assert stepped[0, 0] > before[0, 0] and stepped[0, 3] < before[0, 3]
+    # Off (the default) it is the negatives alone.
+    off = unsupported_score_loss(logits, coverage, scenes, min_coverage=0.5)
+    assert off.num_supported == 0
+    assert float(off.total.detach()) == pytest.approx(math.log1p(math.exp(-4.0)))
+
+
 def test_the_score_term_is_a_zero_tied_to_the_graph_without_unsupported_proposals():
     logits = torch.randn(2, 4, 2, requires_grad=True)
     loss = unsupported_score_loss(logits, torch.ones(2, 4), torch.tensor([True, True]), 0.5)

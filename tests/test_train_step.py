@@ -243,6 +243,19 @@ def test_the_support_method_trains_the_score_term_alone_with_an_ema_teacher():
     assert metrics.loss == pytest.approx(metrics.supervised + 0.5 * metrics.support, rel=1e-5)
     for t, p in zip(state.teacher.parameters(), state.student.parameters(), strict=True):
         torch.testing.assert_close(t, p)  # momentum 0 at step 0: the teacher is the student
+    assert metrics.support_supported == 0
+    with pytest.raises(ConfigError, match="support_keep_coverage"):
+        validate_config(replace(config, semi=replace(config.semi, support_keep_coverage=0.3)))
+    # The keep anchor on: the term still enters the loss as weight x term.
+    anchored = replace(config, semi=replace(config.semi, support_keep_coverage=0.6))
+    validate_config(anchored)
+    torch.manual_seed(0)
+    state = build_train_state(anchored, "cpu")
+    metrics = train_step(
+        state, next(stream_for(anchored, *rooms())), anchored, None, None, step_generator(0, 0)
+    )
+    assert metrics.support_unsupported > 0
+    assert metrics.loss == pytest.approx(metrics.supervised + 0.5 * metrics.support, rel=1e-5)
 
 
 @pytest.mark.parametrize("plain", [False, True])

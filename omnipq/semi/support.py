@@ -117,16 +117,19 @@ def quad_point_coverage(
 
 
 class SupportScoreLoss(NamedTuple):
-    """The unsupported-quad score term.
+    """The support score term.
 
     Fields:
-        total: scalar, the mean cross-entropy towards "no wall" over the unsupported
-            proposals of the selected scenes; a zero tied to the graph when there are none.
-        num_unsupported: how many proposals took part.
+        total: scalar, the mean cross-entropy over the proposals it acts on (towards "no
+            wall" for the unsupported ones, "wall" for the kept supported ones) of the
+            selected scenes; a zero tied to the graph when there are none.
+        num_unsupported: how many proposals were pushed towards "no wall".
+        num_supported: how many were held at "wall" (0 unless ``keep_coverage`` is set).
     """
 
     total: torch.Tensor
     num_unsupported: int
+    num_supported: int = 0
 
 
 def unsupported_score_loss(
@@ -134,19 +137,34 @@ def unsupported_score_loss(
     coverage: torch.Tensor,
     scene_mask: torch.Tensor,
     min_coverage: float,
+    keep_coverage: float = 0.0,
 ) -> SupportScoreLoss:
     """Cross-entropy towards "no wall" for every proposal whose coverage is below
-    ``min_coverage``, in the masked scenes. Only negatives: a supported quad is not pushed
-    up, since a quad on a wall's plane with the wrong extent is supported too.
+    ``min_coverage``, in the masked scenes.
+
+    Supported quads are not pushed up by default, since a quad on a wall's plane with the
+    wrong extent is supported too. With ``keep_coverage`` > 0, a proposal the student already
+    keeps (wall probability above 0.5) whose coverage is at least ``keep_coverage`` is held
+    at "wall": without that anchor the push on the unsupported ones also lowers the scores
+    of the walls the student finds (a score head cannot compute the coverage exactly), and
+    half of them or more fall under the protocol's threshold (results/claims.md).
 
     Args:
         score_logits: (B, Q, 2) the student's (no wall, wall) logits.
         coverage: (B, Q) from :func:`quad_point_coverage`.
         scene_mask: (B,) bool, the scenes that take part (the unlabelled ones).
     """
+    log_p = F.log_softmax(score_logits, dim=-1)  # (B, Q, 2)
     unsupported = (coverage < min_coverage) & scene_mask[:, None]  # (B, Q)
-    ce = -F.log_softmax(score_logits, dim=-1)[..., 0]  # (B, Q)
-    count = unsupported.sum()
-    # Multiplying by the mask (not indexing) keeps the graph shape fixed for DDP.
-    total = (ce * unsupported).sum() / count.clamp(min=1)
-    return SupportScoreLoss(total=total, num_unsupported=int(count))
+    if keep_coverage > 0:
+        kept = log_p[..., 1].detach() > math.log(0.5)
+        supported = (coverage >= keep_coverage) & kept & scene_mask[:, None]
+    else:
+        supported = torch.zeros_like(unsupported)
+    count = unsupported.sum() + supported.sum()
+    # Multiplying by the masks (not indexing) keeps the graph shape fixed for DDP.
+    ce = -(log_p[..., 0] * unsupported + log_p[..., 1] * supported)
+    total = ce.sum() / count.clamp(min=1)
+    return SupportScoreLoss(
+        total=total, num_unsupported=int(unsupported.sum()), num_supported=int(supported.sum())
+    )

@@ -38,7 +38,8 @@ class StepMetrics:
     qmt_weight: float = 0.0
     gmf: float = 0.0
     support: float = 0.0  # the unsupported-quad score term (semi.support_weight), unweighted
-    support_unsupported: int = 0  # proposals it acted on
+    support_unsupported: int = 0  # proposals it pushed towards "no wall"
+    support_supported: int = 0  # kept proposals it held at "wall" (semi.support_keep_coverage)
     teacher_student_distance: float = 0.0  # mean matched quad distance, Eq. (1)
     pseudo_labels_requested: int = 0
     pseudo_labels_accepted: int = 0

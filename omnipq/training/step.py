@@ -222,7 +222,7 @@ def train_step(
     total = supervised.total
 
     qmt_value = qmt_weight = distance = gmf_value = support_value = 0.0
-    requested = accepted = missed = unsupported = 0
+    requested = accepted = missed = unsupported = supported = 0
     # The teacher's predictions feed QMT and GMF; the support term reads the student alone.
     if uses_qmt(method) or uses_gmf(method):
         if state.teacher is None:
@@ -284,11 +284,16 @@ def train_step(
             output.final.as_quads()[unlabelled_scenes],
         )  # in this step's frame, like the points
         support = unsupported_score_loss(
-            output.final.score_logits, coverage, unlabelled_scenes, semi.support_min_coverage
+            output.final.score_logits,
+            coverage,
+            unlabelled_scenes,
+            semi.support_min_coverage,
+            semi.support_keep_coverage,
         )
         total = total + semi.support_weight * support.total
         support_value = float(support.total.detach())
         unsupported = support.num_unsupported
+        supported = support.num_supported
 
     state.optimizer.zero_grad(set_to_none=True)
     total.backward()
@@ -320,6 +325,7 @@ def train_step(
         gmf=gmf_value,
         support=support_value,
         support_unsupported=unsupported,
+        support_supported=supported,
         teacher_student_distance=distance,
         pseudo_labels_requested=requested,
         pseudo_labels_accepted=accepted,
