@@ -63,6 +63,16 @@ SECTIONS = [
         "An extension: the omni row with the support score term (grid omni_1000_support)",
     ),
     (
+        "omni_1000_support_keep/semi",
+        "An extension: the omni support term at the coverage chosen on labelled rooms, with the"
+        " keep anchor (grid omni_1000_support_keep)",
+    ),
+    (
+        "long10_1000_support_keep/semi",
+        "An extension: the 10 % support term at the coverage chosen on labelled rooms, with the"
+        " keep anchor (grid long10_1000_support_keep)",
+    ),
+    (
         "omni_1000_grow_best/semi",
         "The omni row with the best pick and the grown refit (grid omni_1000_grow_best)",
     ),
