@@ -9,7 +9,7 @@ import argparse
 import dataclasses
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,39 +39,51 @@ def _device_of(model: nn.Module) -> torch.device:
     return next(model.parameters()).device
 
 
-@torch.no_grad()
-def predict_views(
-    model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int = 4
-) -> dict[str, tuple[np.ndarray, Scan]]:
-    """scan_id -> ((Q, 9) raw final-head quads ``[c, n, w, h, score]`` before NMS, the
-    ``model_config.num_points`` view they were predicted from, sampled with a fixed seed)."""
+def _predicted_views(
+    model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int
+) -> Iterator[tuple[Scan, np.ndarray]]:
+    """(the ``model_config.num_points`` view of each scan, sampled with a fixed seed, its
+    (Q, 9) raw final-head quads ``[c, n, w, h, score]`` before NMS), in scan order."""
     from omnipq.data.preprocess import sample_scan
 
     was_training = model.training
     model.eval()
     device = _device_of(model)
-    out: dict[str, tuple[np.ndarray, Scan]] = {}
     try:
         for start in range(0, len(scans), batch_size):
             chunk = [
                 sample_scan(s, model_config.num_points, PREDICT_SEED)
                 for s in scans[start : start + batch_size]
             ]
-            batch = collate_scans(chunk)
-            quads = model(batch.points.to(device)).final.as_quads()  # (B, Q, 9)
-            for view, q in zip(chunk, quads.cpu().numpy(), strict=True):
-                out[view.scan_id] = (q, view)
+            with torch.no_grad():
+                quads = model(collate_scans(chunk).points.to(device)).final.as_quads()
+            yield from zip(chunk, quads.cpu().numpy(), strict=True)
     finally:
         model.train(was_training)
-    return out
+
+
+def predict_views(
+    model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int = 4
+) -> dict[str, tuple[np.ndarray, Scan]]:
+    """scan_id -> ((Q, 9) raw quads, the view they were predicted from); the views are what
+    the support filter reads (:func:`drop_unsupported`)."""
+    return {
+        view.scan_id: (quads, view)
+        for view, quads in _predicted_views(model, scans, model_config, batch_size)
+    }
 
 
 def predict_raw(
     model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int = 4
 ) -> dict[str, np.ndarray]:
-    """scan_id -> (Q, 9) raw final-head quads (:func:`predict_views` without the views)."""
-    views = predict_views(model, scans, model_config, batch_size)
-    return {scan_id: quads for scan_id, (quads, _) in views.items()}
+    """scan_id -> (Q, 9) raw final-head quads ``[c, n, w, h, score]`` (before NMS).
+
+    Each scan is first sampled to ``model_config.num_points`` with a fixed seed.
+    """
+    return {
+        view.scan_id: quads
+        for view, quads in _predicted_views(model, scans, model_config, batch_size)
+    }
 
 
 def refine_predictions(
