@@ -258,8 +258,8 @@ class SemiConfig:
     support_weight: float = 0.0
     support_min_coverage: float = 0.5
     # > 0: proposals the student keeps (wall probability > 0.5) covered in at least this share
-    # of their cells are held at "wall" by the same term, so that the push on the unsupported
-    # ones does not lower the walls it finds (0: off).
+    # of their cells are held at "wall", in the same mean as the unsupported ones, so that
+    # the push on those does not lower the walls it finds (0: off).
     support_keep_coverage: float = 0.0
 
 
