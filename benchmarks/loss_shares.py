@@ -4,7 +4,8 @@ Reads the train records of each cell's ``metrics.jsonl`` and prints, over the la
 ``--last`` logged steps, the mean supervised loss, the weighted QMT term
 (``qmt_weight * qmt``, the ramp-up included) and the weighted GMF term
 (``semi.gmf_weight * gmf``), and the weighted support term of the extension
-(``semi.support_weight * support``, 0 without it), each as a share of the total.
+(``semi.support_weight * support``, 0 without it), each as a share of the total, and the
+proposals the support term pushed to "no wall" and held at "wall" per logged step.
 
     .venv/bin/python benchmarks/loss_shares.py benchmarks/results/long10/cells/semi-qmt_gmf-p0.1-s*
 """
@@ -28,6 +29,8 @@ def shares(cell: Path, last: int) -> dict[str, float]:
     support_weight = config["semi"].get("support_weight", 0.0)
     support = np.mean([support_weight * r.get("support", 0.0) for r in rows])
     total = supervised + qmt + gmf + support
+    unsupported = np.mean([r.get("support_unsupported", 0) for r in rows])
+    supported = np.mean([r.get("support_supported", 0) for r in rows])
     return {
         "supervised": supervised,
         "qmt_weighted": qmt,
@@ -36,6 +39,8 @@ def shares(cell: Path, last: int) -> dict[str, float]:
         "qmt_share": qmt / total,
         "gmf_share": gmf / total,
         "support_share": support / total,
+        "support_unsupported": unsupported,
+        "support_supported": supported,
     }
 
 
@@ -46,16 +51,17 @@ def main() -> None:
     args = parser.parse_args()
     print(
         "| cell | supervised | QMT (weighted) | GMF (weighted) | support (weighted) | "
-        "QMT share | GMF share | support share |"
+        "QMT share | GMF share | support share | pushed to no wall | held at wall |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for cell in args.cells:
         s = shares(cell, args.last)
         print(
             f"| {cell.name} | {s['supervised']:.3f} | {s['qmt_weighted']:.4f} | "
             f"{s['gmf_weighted']:.5f} | {s['support_weighted']:.4f} | "
             f"{100 * s['qmt_share']:.2f} % | {100 * s['gmf_share']:.3f} % | "
-            f"{100 * s['support_share']:.2f} % |"
+            f"{100 * s['support_share']:.2f} % | {s['support_unsupported']:.0f} | "
+            f"{s['support_supported']:.1f} |"
         )
 
 
