@@ -113,10 +113,17 @@ def scored_scans(config: JobConfig, which: str, folder: str | None) -> list[Scan
     return validation_scans(read_folder(folder or config.data.val).scans, config.data)
 
 
-def score_cell(cell: Path, which: str, folder: str | None, thresholds: list[float]) -> str:
-    """One table row: the kinds of kept quads, the AUCs, the F1 at each coverage threshold."""
+def score_cell(
+    cell: Path, which: str, folder: str | None, thresholds: list[float], weights: str = "auto"
+) -> str:
+    """One table row: the kinds of kept quads, the AUCs, the F1 at each coverage threshold.
+
+    ``weights``: ``auto`` scores the teacher where the checkpoint has one (what every
+    reported F1 scores), ``student`` the student (an EMA control's student is the
+    supervised baseline)."""
     checkpoint = cell_checkpoint(cell)
-    weights = "teacher" if checkpoint_has_teacher(checkpoint) else "student"
+    if weights == "auto":
+        weights = "teacher" if checkpoint_has_teacher(checkpoint) else "student"
     model, config = load_model_for_inference(checkpoint, "cpu", weights)
     scans = scored_scans(config, which, folder)
     views = predict_views(model, scans, config.model)
@@ -170,6 +177,12 @@ def main() -> None:
     )
     parser.add_argument("--val", default=None, help="a labelled folder instead of the val split")
     parser.add_argument("--thresholds", type=float, nargs="+", default=list(COVERAGE_THRESHOLDS))
+    parser.add_argument(
+        "--weights",
+        choices=("auto", "student", "teacher"),
+        default="auto",
+        help="auto: the teacher where the checkpoint has one",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(
@@ -180,7 +193,7 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for cell in args.cells:
-        print(score_cell(cell, args.scans, args.val, args.thresholds), flush=True)
+        print(score_cell(cell, args.scans, args.val, args.thresholds, args.weights), flush=True)
 
 
 if __name__ == "__main__":

@@ -258,9 +258,13 @@ class SemiConfig:
     support_weight: float = 0.0
     support_min_coverage: float = 0.5
     # > 0: proposals the student keeps (wall probability > 0.5) covered in at least this share
-    # of their cells are held at "wall", in the same mean as the unsupported ones, so that
-    # the push on those does not lower the walls it finds (0: off).
+    # of their cells are held at "wall" (in the same mean as the unsupported ones unless
+    # support_keep_balanced), so that the push on those does not lower the walls it finds
+    # (0: off).
     support_keep_coverage: float = 0.0
+    # True: the held proposals get their own mean, added to the unsupported ones' mean, so
+    # that a few held among a thousand pushed still weigh as much (needs the keep anchor).
+    support_keep_balanced: bool = False
 
 
 @dataclass(frozen=True)
@@ -516,6 +520,8 @@ def validate_config(config: JobConfig) -> None:
             "semi.support_keep_coverage must be 0 (off) or in [support_min_coverage, 1], "
             f"got {keep}"
         )
+    if config.semi.support_keep_balanced and keep == 0:
+        raise ConfigError("semi.support_keep_balanced needs semi.support_keep_coverage > 0")
     if config.semi.gmf_filter not in ("mixture", "fixed"):
         raise ConfigError(
             f"semi.gmf_filter: {config.semi.gmf_filter!r} is not 'mixture' or 'fixed'"

@@ -175,6 +175,32 @@ def test_the_keep_anchor_holds_kept_supported_proposals_at_wall_in_the_same_mean
     assert float(off.total.detach()) == pytest.approx(math.log1p(math.exp(-4.0)))
 
 
+def test_the_balanced_anchor_adds_the_two_groups_means():
+    """semi.support_keep_balanced: the held proposals' mean plus the pushed ones' mean, in
+    closed form, whatever the two counts; a group that is empty adds nothing."""
+    logits = torch.tensor(
+        [[[0.0, 2.0], [0.0, -4.0], [0.0, -1.0], [0.0, 0.5]]], dtype=torch.float64
+    ).requires_grad_()
+    coverage = torch.tensor([[0.9, 0.1, 0.2, 0.3]], dtype=torch.float64)
+    scenes = torch.tensor([True])
+    loss = unsupported_score_loss(logits, coverage, scenes, 0.5, keep_coverage=0.8, balanced=True)
+    # one held (0): -log sigmoid(2); three pushed (1-3): -log(1 - sigmoid(l)) = log1p(exp(l))
+    pushed = np.mean([math.log1p(math.exp(v)) for v in (-4.0, -1.0, 0.5)])
+    assert (loss.num_unsupported, loss.num_supported) == (3, 1)
+    assert float(loss.total.detach()) == pytest.approx(math.log1p(math.exp(-2.0)) + pushed)
+    # The held proposal weighs as much as the three pushed together.
+    loss.total.backward()
+    assert float(logits.grad[0, 0].abs().sum()) == pytest.approx(
+        2 * torch.sigmoid(torch.tensor(-2.0)).item()
+    )
+    none_held = unsupported_score_loss(
+        logits, torch.full((1, 4), 0.1, dtype=torch.float64), scenes, 0.5, 0.8, balanced=True
+    )
+    expected = np.mean([math.log1p(math.exp(v)) for v in (2.0, -4.0, -1.0, 0.5)])
+    assert none_held.num_supported == 0
+    assert float(none_held.total.detach()) == pytest.approx(expected)
+
+
 def test_the_score_term_is_a_zero_tied_to_the_graph_without_unsupported_proposals():
     logits = torch.randn(2, 4, 2, requires_grad=True)
     loss = unsupported_score_loss(logits, torch.ones(2, 4), torch.tensor([True, True]), 0.5)

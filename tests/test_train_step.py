@@ -256,6 +256,16 @@ def test_the_support_method_trains_the_score_term_alone_with_an_ema_teacher():
     )
     assert metrics.support_unsupported > 0
     assert metrics.loss == pytest.approx(metrics.supervised + 0.5 * metrics.support, rel=1e-5)
+    with pytest.raises(ConfigError, match="support_keep_balanced"):
+        validate_config(replace(config, semi=replace(config.semi, support_keep_balanced=True)))
+    balanced = replace(anchored, semi=replace(anchored.semi, support_keep_balanced=True))
+    validate_config(balanced)
+    torch.manual_seed(0)
+    state = build_train_state(balanced, "cpu")
+    metrics = train_step(
+        state, next(stream_for(balanced, *rooms())), balanced, None, None, step_generator(0, 0)
+    )
+    assert metrics.loss == pytest.approx(metrics.supervised + 0.5 * metrics.support, rel=1e-5)
 
 
 @pytest.mark.parametrize("plain", [False, True])

@@ -122,7 +122,8 @@ class SupportScoreLoss(NamedTuple):
     Fields:
         total: scalar, the mean cross-entropy over the proposals it acts on (towards "no
             wall" for the unsupported ones, "wall" for the kept supported ones) of the
-            selected scenes; a zero tied to the graph when there are none.
+            selected scenes, or the sum of the two groups' means when balanced; a zero
+            tied to the graph when there are none.
         num_unsupported: how many proposals were pushed towards "no wall".
         num_supported: how many were held at "wall" (0 unless ``keep_coverage`` is set).
     """
@@ -138,6 +139,7 @@ def unsupported_score_loss(
     scene_mask: torch.Tensor,
     min_coverage: float,
     keep_coverage: float = 0.0,
+    balanced: bool = False,
 ) -> SupportScoreLoss:
     """Cross-entropy towards "no wall" for every proposal whose coverage is below
     ``min_coverage``, in the masked scenes.
@@ -148,6 +150,10 @@ def unsupported_score_loss(
     at "wall": without that anchor the push on the unsupported ones also lowers the scores
     of the walls the student finds (a score head cannot compute the coverage exactly), and
     half of them or more fall under the protocol's threshold (results/claims.md).
+
+    ``balanced`` gives the held proposals their own mean, added to the negatives' mean: in
+    one pooled mean they are a few in a thousand on a new domain (under 1 % of the term on
+    the arkit-like rooms), too few to hold anything.
 
     Args:
         score_logits: (B, Q, 2) the student's (no wall, wall) logits.
@@ -161,10 +167,13 @@ def unsupported_score_loss(
         supported = (coverage >= keep_coverage) & kept & scene_mask[:, None]
     else:
         supported = torch.zeros_like(unsupported)
-    count = unsupported.sum() + supported.sum()
     # Multiplying by the masks (not indexing) keeps the graph shape fixed for DDP.
-    ce = -(log_p[..., 0] * unsupported + log_p[..., 1] * supported)
-    total = ce.sum() / count.clamp(min=1)
+    push = -(log_p[..., 0] * unsupported).sum()
+    hold = -(log_p[..., 1] * supported).sum()
+    if balanced:
+        total = push / unsupported.sum().clamp(min=1) + hold / supported.sum().clamp(min=1)
+    else:
+        total = (push + hold) / (unsupported.sum() + supported.sum()).clamp(min=1)
     return SupportScoreLoss(
         total=total, num_unsupported=int(unsupported.sum()), num_supported=int(supported.sum())
     )

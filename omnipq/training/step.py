@@ -289,6 +289,7 @@ def train_step(
             unlabelled_scenes,
             semi.support_min_coverage,
             semi.support_keep_coverage,
+            semi.support_keep_balanced,
         )
         total = total + semi.support_weight * support.total
         support_value = float(support.total.detach())
