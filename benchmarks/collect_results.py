@@ -68,6 +68,11 @@ SECTIONS = [
         " keep anchor (grid omni_1000_support_keep)",
     ),
     (
+        "omni_1000_support_balanced/semi",
+        "An extension: the omni support term with the keep anchor in a mean of its own"
+        " (grid omni_1000_support_balanced)",
+    ),
+    (
         "long10_1000_support_keep/semi",
         "An extension: the 10 % support term at the coverage chosen on labelled rooms, with the"
         " keep anchor (grid long10_1000_support_keep)",
