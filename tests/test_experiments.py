@@ -117,6 +117,9 @@ def test_settings_a_method_never_reads_do_not_make_its_cell_stale():
     assert not method_reads("gmf", "semi.qmt_weight") and method_reads("qmt", "semi.qmt_weight")
     assert not method_reads("supervised_ema", "semi.unlabelled_per_batch")
     assert method_reads("supervised_ema", "semi.ema_max_momentum")
+    # The supervised pretraining keeps no teacher: a grid that only changes the momentum
+    # reuses it.
+    assert not method_reads("supervised", "semi.ema_max_momentum")
     assert method_reads("supervised", "semi.method") and method_reads("supervised", "optim.lr")
 
 

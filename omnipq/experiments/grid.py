@@ -13,7 +13,14 @@ from pathlib import Path
 
 import tomllib
 
-from omnipq.config import load_config, merge_dicts, uses_gmf, uses_qmt, uses_unlabelled
+from omnipq.config import (
+    has_teacher,
+    load_config,
+    merge_dicts,
+    uses_gmf,
+    uses_qmt,
+    uses_unlabelled,
+)
 
 log = logging.getLogger(__name__)
 
@@ -284,9 +291,10 @@ def stale_keys(stored: dict, current: dict, prefix: str = "") -> list[str]:
 def method_reads(method: str, key: str) -> bool:
     """Whether a run of ``method`` reads the dotted config ``key``.
 
-    GMF's settings do not touch a run without GMF, nor QMT's a run without QMT, so a grid
-    that changes only those reuses such finished cells (its pretrainings, its EMA
-    controls) instead of refusing them as run with another config.
+    GMF's settings do not touch a run without GMF, nor QMT's a run without QMT, nor the
+    teacher's momentum a run without a teacher, so a grid that changes only those reuses
+    such finished cells (its pretrainings, its EMA controls) instead of refusing them as
+    run with another config.
     """
     if key.startswith("semi.gmf_"):
         return uses_gmf(method)
@@ -294,6 +302,8 @@ def method_reads(method: str, key: str) -> bool:
         return uses_qmt(method)
     if key == "semi.unlabelled_per_batch" or key.startswith("semi.support_"):
         return uses_unlabelled(method)
+    if key == "semi.ema_max_momentum":
+        return has_teacher(method)
     return True
 
 
