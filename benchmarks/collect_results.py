@@ -45,6 +45,10 @@ SECTIONS = [
         "long10_1000_strong/semi",
         "The 10 % row with each unlabelled term at about a tenth of the loss (long10_1000_strong)",
     ),
+    (
+        "long10_1000_m99/semi",
+        "The 10 % row with the teacher's momentum capped at 0.99 (grid long10_1000_m99)",
+    ),
     ("omni_1000/semi", "The omni row over 1000 continuation steps (grid omni_1000, seeds 0-2)"),
     (
         "omni_1000_eq10/semi",
@@ -53,6 +57,10 @@ SECTIONS = [
     (
         "omni_1000_cand1024/semi",
         "The omni row with GMF's mixture on 1024 candidates (grid omni_1000_cand1024)",
+    ),
+    (
+        "omni_1000_m99/semi",
+        "The omni row with the teacher's momentum capped at 0.99 (grid omni_1000_m99)",
     ),
     (
         "long10_1000_support/semi",
