@@ -44,7 +44,7 @@ from omnipq.evaluation.metric import (
     postprocess_quads,
     precision_recall_f1,
 )
-from omnipq.experiments.grid import PRETRAIN_WEIGHTS
+from omnipq.experiments.grid import cell_model_file
 from omnipq.semi.gmf import filter_quad_points
 from omnipq.semi.support import quad_point_support
 from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
@@ -96,12 +96,6 @@ def auc(values: np.ndarray, positive: np.ndarray) -> float:
     return float(greater / (len(pos) * len(neg)))
 
 
-def cell_checkpoint(cell: Path) -> Path:
-    """A cell's checkpoint, or the weights a finished pretraining keeps instead."""
-    checkpoint = cell / "checkpoint.pt"
-    return checkpoint if checkpoint.exists() else cell / PRETRAIN_WEIGHTS
-
-
 def scored_scans(config: JobConfig, which: str, folder: str | None) -> list[Scan]:
     """The labelled scans a cell is scored on: ``val`` (its val split, or ``folder``) or
     ``labelled`` (the labelled share of its training rooms, all a user has walls for)."""
@@ -121,7 +115,7 @@ def score_cell(
     ``weights``: ``auto`` scores the teacher where the checkpoint has one (what every
     reported F1 scores), ``student`` the student (an EMA control's student is the
     supervised baseline)."""
-    checkpoint = cell_checkpoint(cell)
+    checkpoint = cell_model_file(cell)
     if weights == "auto":
         weights = "teacher" if checkpoint_has_teacher(checkpoint) else "student"
     model, config = load_model_for_inference(checkpoint, "cpu", weights)

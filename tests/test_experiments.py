@@ -134,7 +134,7 @@ def test_a_finished_pretraining_starts_its_continuations_only_from_its_own_weigh
     tmp_path, caplog
 ):
     from omnipq.config import JobConfig, ModelConfig, model_preset
-    from omnipq.experiments import PRETRAIN_WEIGHTS, pretrain_weights_ready
+    from omnipq.experiments import PRETRAIN_WEIGHTS, cell_model_file, pretrain_weights_ready
     from omnipq.training.checkpoint import load_model_for_inference, save_checkpoint
     from omnipq.training.state import build_train_state
 
@@ -146,6 +146,10 @@ def test_a_finished_pretraining_starts_its_continuations_only_from_its_own_weigh
     model, _ = load_model_for_inference(old_grid / PRETRAIN_WEIGHTS)
     for key, value in state.student_module.state_dict().items():
         assert (model.state_dict()[key] == value).all(), key
+    # The diagnostics read a cell's checkpoint (its teacher too) before the bare weights.
+    assert cell_model_file(old_grid) == old_grid / "checkpoint.pt"
+    (old_grid / "checkpoint.pt").unlink()
+    assert cell_model_file(old_grid) == old_grid / PRETRAIN_WEIGHTS
     fresh_clone = tmp_path / "pretrain-supervised-p0.1-s1"  # results only, no weights
     fresh_clone.mkdir()
     (fresh_clone / "result.json").write_text("{}")

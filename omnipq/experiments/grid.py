@@ -76,6 +76,15 @@ STUDENT_EVAL = "student_eval.json"
 PRETRAIN_WEIGHTS = "weights.pt"
 
 
+def cell_model_file(folder: Path) -> Path:
+    """The model a finished cell's folder holds: its checkpoint (with the teacher, where it
+    had one), else the weights a finished pretraining keeps instead of its checkpoint."""
+    from omnipq.training.local import CHECKPOINT_NAME
+
+    checkpoint = folder / CHECKPOINT_NAME
+    return checkpoint if checkpoint.exists() else folder / PRETRAIN_WEIGHTS
+
+
 @dataclass(frozen=True)
 class GridSpec:
     """What to run; read from a grid TOML file (see ``benchmarks/grids/``)."""
