@@ -28,6 +28,7 @@ SECTIONS = [
     ("normal_quality", "Point normals on real ScanNet walls: how many neighbours"),
     ("score_threshold", "Quadness scores: precision and recall above each score threshold"),
     ("score_support", "The points behind each kept quad: false-positive kinds and coverage"),
+    ("equivariance", "QMT's own objective: how far each model's walls agree with themselves"),
     (
         "long10_pick/semi",
         "Which quad GMF refits: qmt_gmf_grow against qmt_gmf_grow_best (grid long10_pick)",

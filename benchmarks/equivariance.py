@@ -28,13 +28,14 @@ Diagnostic only; the command behind results/equivariance.md is printed there:
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from omnipq.config import JobConfig
+from omnipq.config import AugmentConfig, JobConfig
 from omnipq.data.batch import collate_scans
 from omnipq.data.preprocess import sample_scan
 from omnipq.data.scan import Scan
@@ -174,10 +175,17 @@ def main() -> None:
     )
     parser.add_argument("--scans", choices=("val", "labelled", "pool"), default="val")
     parser.add_argument("--transforms", type=int, default=TRANSFORMS_PER_SCAN)
+    parser.add_argument(
+        "--no-transform",
+        action="store_true",
+        help="T = identity: view B differs from A by its FPS seed alone",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(
-        f"{args.scans} scans, {args.transforms} transforms each. "
+        f"{args.scans} scans, "
+        + ("no transform (T = identity). " if args.no_transform else "")
+        + f"{args.transforms} transforms each. "
         "Eq. 3 and Eq. 1: lower is more equivariant; self F1: higher is."
     )
     print()
@@ -191,7 +199,12 @@ def main() -> None:
         kinds = ["student", "teacher"] if checkpoint_has_teacher(checkpoint) else ["student"]
         for weights in kinds:
             model, config = load_model_for_inference(checkpoint, "cpu", weights)
+            if args.no_transform:
+                still = AugmentConfig(flip=False, rotate=False, scale=False)
+                config = replace(config, data=replace(config.data, augment=still))
             scans = split_scans(config, args.scans)
+            if not scans:
+                raise SystemExit(f"{cell}: its {args.scans} split holds no scan with walls")
             a = agreement(model, config, scans, args.transforms)
             print(
                 f"| {cell.name} | {weights} | {a.eq3:.3f} | {a.eq1:.3f} | {a.self_f1:.1f} | "
