@@ -176,6 +176,9 @@ def main() -> None:
     parser.add_argument("--scans", choices=("val", "labelled", "pool"), default="val")
     parser.add_argument("--transforms", type=int, default=TRANSFORMS_PER_SCAN)
     parser.add_argument(
+        "--view-seed", type=int, default=OTHER_VIEW_SEED, help="the FPS seed of view B"
+    )
+    parser.add_argument(
         "--no-transform",
         action="store_true",
         help="T = identity: view B differs from A by its FPS seed alone",
@@ -185,7 +188,7 @@ def main() -> None:
     print(
         f"{args.scans} scans, "
         + ("no transform (T = identity). " if args.no_transform else "")
-        + f"{args.transforms} transforms each. "
+        + f"{args.transforms} transforms each, view B's FPS seed {args.view_seed}. "
         "Eq. 3 and Eq. 1: lower is more equivariant; self F1: higher is."
     )
     print()
@@ -205,7 +208,7 @@ def main() -> None:
             scans = split_scans(config, args.scans)
             if not scans:
                 raise SystemExit(f"{cell}: its {args.scans} split holds no scan with walls")
-            a = agreement(model, config, scans, args.transforms)
+            a = agreement(model, config, scans, args.transforms, args.view_seed)
             print(
                 f"| {cell.name} | {weights} | {a.eq3:.3f} | {a.eq1:.3f} | {a.self_f1:.1f} | "
                 f"{a.self_strict_f1:.1f} | {a.f1:.1f} | {a.f1_a:.1f} | "
