@@ -1,5 +1,6 @@
 """The experiment grid: cell order and dependencies, locks, resumability, the tables."""
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -246,6 +247,14 @@ def test_summary_groups_f1_by_row_and_method():
     assert "student weights" in markdown_tables(alone, spec)
     baseline = summarize([result("semi", "supervised", 0.1, 0, 0.2)], spec)
     assert "student weights" not in markdown_tables(baseline, spec)
+    # The header says what the cells continue: a pretraining, or nothing (a joint grid).
+    assert "800 supervised pretraining steps, then 300 steps" in text
+    assert "continues the same pretrained checkpoint" in text
+    joint = dataclasses.replace(spec, pretrain_steps=0)
+    joint_text = markdown_tables(table, joint)
+    assert "300 steps per method from a random initialisation" in joint_text
+    assert "pretrain" not in joint_text.split("\n\n")[0]
+    assert "starts from the same initial weights" in joint_text
     json.dumps(table)
 
 

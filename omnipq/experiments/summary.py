@@ -177,10 +177,24 @@ def _fraction_rows(fractions: dict, spec: GridSpec) -> list[str]:
 
 
 def markdown_tables(table: dict, spec: GridSpec) -> str:
+    if spec.pretrain_steps > 0:
+        schedule = (
+            f"{spec.pretrain_steps} supervised pretraining steps, then {spec.num_steps} "
+            "steps per method"
+        )
+        pairing = (
+            "every method of a seed continues the same pretrained checkpoint, so this removes "
+            "the pretraining spread"
+        )
+    else:
+        schedule = f"{spec.num_steps} steps per method from a random initialisation"
+        pairing = (
+            "every method of a seed starts from the same initial weights, so this removes the "
+            "spread between seeds"
+        )
     lines = [
-        f"F1 (%) under the standard protocol on the held-out val split; median over seeds ± half "
-        f"the range; {spec.pretrain_steps} supervised pretraining steps, then {spec.num_steps} "
-        "steps per method. Cells of other n are medians over other seeds: compare methods "
+        "F1 (%) under the standard protocol on the held-out val split; median over seeds ± half "
+        f"the range; {schedule}. Cells of other n are medians over other seeds: compare methods "
         "by the paired differences below.",
     ]
     if table["fractions"]:  # an omni-only grid has no fraction rows
@@ -200,8 +214,7 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
         ]
         lines += _fraction_rows(student["fractions"], spec)
     references = {
-        "baseline": "Difference to the baseline in F1 points, paired by seed (every method of a "
-        "seed continues the same pretrained checkpoint, so this removes the pretraining spread):",
+        "baseline": f"Difference to the baseline in F1 points, paired by seed ({pairing}):",
         "ema_control": "Difference to ema_control (the baseline's own training with an EMA "
         "teacher, no unlabelled scan): what the unlabelled scans add beyond the averaging:",
     }
