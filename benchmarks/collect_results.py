@@ -50,6 +50,14 @@ SECTIONS = [
         "long10_1000_m99/semi",
         "The 10 % row with the teacher's momentum capped at 0.99 (grid long10_1000_m99)",
     ),
+    (
+        "joint10_2000/semi",
+        "The 10 % row trained jointly from a random initialisation, 2000 steps (joint10_2000)",
+    ),
+    (
+        "joint10_2000_zero/semi",
+        "joint10_2000's batches without the unlabelled terms: QMT at weight 0 (joint10_2000_zero)",
+    ),
     ("omni_1000/semi", "The omni row over 1000 continuation steps (grid omni_1000, seeds 0-2)"),
     (
         "omni_1000_eq10/semi",
