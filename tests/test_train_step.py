@@ -28,7 +28,7 @@ from omnipq.geometry.quads import quads_from_segment
 from omnipq.semi.ema import ema_momentum
 from omnipq.semi.qmt import sigmoid_rampup
 from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank, RefinedQuad
-from omnipq.training.data import StepInputStream
+from omnipq.training.data import StepInputStream, ViewCache
 from omnipq.training.records import StepInputs
 from omnipq.training.state import build_train_state, step_generator
 from omnipq.training.step import pseudo_label_loss, train_step
@@ -99,7 +99,9 @@ def rooms(
     return labelled, unlabelled
 
 
-def stream_for(config: JobConfig, labelled, unlabelled) -> StepInputStream:
+def stream_for(
+    config: JobConfig, labelled, unlabelled, view_cache: ViewCache | None = None
+) -> StepInputStream:
     teacher = uses_unlabelled(config.semi.method)
     return StepInputStream(
         labelled,
@@ -110,6 +112,7 @@ def stream_for(config: JobConfig, labelled, unlabelled) -> StepInputStream:
         with_teacher_view=teacher,
         seed=config.train.seed,
         prefetch=False,
+        view_cache=view_cache,
     )
 
 
@@ -199,6 +202,42 @@ def test_supervised_ema_is_the_supervised_student_with_an_ema_teacher():
         )
         for t, r in zip(ema.teacher.parameters(), reference, strict=True):
             torch.testing.assert_close(t.double(), r, rtol=0, atol=1e-6)
+
+
+def test_qmt_at_weight_zero_is_the_ema_control_but_for_the_dropout_stream():
+    """The batch control of a joint grid (method qmt, qmt_weight 0): its unlabelled scans share
+    the batch but not the supervised gradient (GroupNorm and LayerNorm are per scan, the loss
+    is a mean over the labelled scans' positives), so with dropout off it takes the EMA
+    control's steps up to float rounding. With dropout on, the masks are drawn over the whole
+    batch, so the labelled scans get other masks than in the control from the first step: the
+    two are one training on two random streams. Both read the experiments' view cache: without
+    it a labelled scan's student sample is drawn apart from a teacher view's in one method and
+    alone in the other."""
+    labelled, unlabelled = rooms(num_labelled=2, num_unlabelled=2)
+    for dropout in (0.0, 0.1):
+        configs = [tiny_config("supervised_ema", dropout), tiny_config("qmt", dropout)]
+        configs[1] = replace(configs[1], semi=replace(configs[1].semi, qmt_weight=0.0))
+        losses, weights = [], []
+        for config in configs:
+            torch.manual_seed(3)
+            state = build_train_state(config, "cpu")
+            cache = ViewCache(4, config.model.num_points, 0, "")
+            stream = stream_for(config, labelled, unlabelled, cache)
+            steps = [
+                train_step(state, next(stream), config, None, None, step_generator(0, step))
+                for step in range(3)
+            ]
+            unlabelled_per_step = 0 if config.semi.method == "supervised_ema" else 2
+            assert [m.num_unlabelled for m in steps] == [unlabelled_per_step] * 3
+            losses.append([m.supervised for m in steps])
+            weights.append(torch.cat([p.detach().flatten() for p in state.student.parameters()]))
+        difference = float((weights[0] - weights[1]).abs().max())
+        if dropout == 0.0:
+            assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+            assert difference < 1e-5
+        else:
+            assert losses[0][0] != pytest.approx(losses[1][0], rel=1e-3)
+            assert difference > 1e-3
 
 
 def test_the_support_term_adds_its_weighted_value_on_the_unlabelled_scenes_only():
