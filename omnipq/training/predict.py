@@ -40,10 +40,15 @@ def _device_of(model: nn.Module) -> torch.device:
 
 
 def _predicted_views(
-    model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int
+    model: nn.Module,
+    scans: Sequence[Scan],
+    model_config: ModelConfig,
+    batch_size: int,
+    view_seed: int = PREDICT_SEED,
 ) -> Iterator[tuple[Scan, np.ndarray]]:
-    """(the ``model_config.num_points`` view of each scan, sampled with a fixed seed, its
-    (Q, 9) raw final-head quads ``[c, n, w, h, score]`` before NMS), in scan order."""
+    """(the ``model_config.num_points`` view of each scan, sampled with the fixed FPS seed
+    ``view_seed``, its (Q, 9) raw final-head quads ``[c, n, w, h, score]`` before NMS), in
+    scan order."""
     from omnipq.data.preprocess import sample_scan
 
     was_training = model.training
@@ -52,7 +57,7 @@ def _predicted_views(
     try:
         for start in range(0, len(scans), batch_size):
             chunk = [
-                sample_scan(s, model_config.num_points, PREDICT_SEED)
+                sample_scan(s, model_config.num_points, view_seed)
                 for s in scans[start : start + batch_size]
             ]
             with torch.no_grad():
@@ -63,26 +68,34 @@ def _predicted_views(
 
 
 def predict_views(
-    model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int = 4
+    model: nn.Module,
+    scans: Sequence[Scan],
+    model_config: ModelConfig,
+    batch_size: int = 4,
+    view_seed: int = PREDICT_SEED,
 ) -> dict[str, tuple[np.ndarray, Scan]]:
     """scan_id -> ((Q, 9) raw quads, the view they were predicted from); the views are what
     the support filter reads (:func:`drop_unsupported`)."""
     return {
         view.scan_id: (quads, view)
-        for view, quads in _predicted_views(model, scans, model_config, batch_size)
+        for view, quads in _predicted_views(model, scans, model_config, batch_size, view_seed)
     }
 
 
 def predict_raw(
-    model: nn.Module, scans: Sequence[Scan], model_config: ModelConfig, batch_size: int = 4
+    model: nn.Module,
+    scans: Sequence[Scan],
+    model_config: ModelConfig,
+    batch_size: int = 4,
+    view_seed: int = PREDICT_SEED,
 ) -> dict[str, np.ndarray]:
     """scan_id -> (Q, 9) raw final-head quads ``[c, n, w, h, score]`` (before NMS).
 
-    Each scan is first sampled to ``model_config.num_points`` with a fixed seed.
+    Each scan is first sampled to ``model_config.num_points`` with the FPS seed ``view_seed``.
     """
     return {
         view.scan_id: quads
-        for view, quads in _predicted_views(model, scans, model_config, batch_size)
+        for view, quads in _predicted_views(model, scans, model_config, batch_size, view_seed)
     }
 
 
@@ -163,21 +176,24 @@ def evaluate_model(
     eval_config: EvalConfig,
     batch_size: int = 4,
     refit: SemiConfig = REFINE_FILTER,
+    view_seed: int = PREDICT_SEED,
 ) -> EvalResult:
     """The layout metric of ``model`` on the labelled ``scans`` (unlabelled ones are skipped);
-    ``refit``: see :func:`refine_predictions`."""
+    ``refit``: see :func:`refine_predictions`. ``view_seed``: the FPS seed of the one view
+    each scan is scored on; the protocol's is PREDICT_SEED, others measure how much a score
+    owes to that one sample (benchmarks/view_f1.py)."""
     from omnipq.evaluation.metric import evaluate_layouts
 
     labelled = [s for s in scans if s.walls is not None]
     if not labelled:
         raise ValueError("evaluate_model: no labelled scans to evaluate on")
     if eval_config.refine_steps > 0 or eval_config.min_coverage > 0:
-        views = predict_views(model, labelled, model_config, batch_size)
+        views = predict_views(model, labelled, model_config, batch_size, view_seed)
         predictions = {
             s.scan_id: postprocess_scan(s, *views[s.scan_id], eval_config, refit) for s in labelled
         }
     else:
-        predictions = predict_raw(model, labelled, model_config, batch_size)
+        predictions = predict_raw(model, labelled, model_config, batch_size, view_seed)
     ground_truth = {s.scan_id: s.walls for s in labelled}
     return evaluate_layouts(predictions, ground_truth, eval_config)
 

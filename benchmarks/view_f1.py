@@ -1,0 +1,139 @@
+"""How much of a cell's F1 is its one evaluation view?
+
+The protocol scores every val room on one FPS sample of it (seed PREDICT_SEED), so each
+cell's F1 carries the luck of that sample on top of its training's. This scores each
+cell's weights on V samples (FPS seeds 0 .. V-1, seed 0 being the protocol's) and prints
+the F1 of each and their mean. With ``--reference``, it also pairs every other set of
+weights with the reference by seed, on the protocol's view and on the mean over views:
+if a difference is the training's, it survives the averaging; if it is one sample's, it
+does not.
+
+Weights: a teacher method's cell is scored with its teacher (the grid's number) and its
+student; the EMA control's student is the supervised baseline. A key names the grid, the
+cell without its seed and the weights, e.g. ``joint10_2000/ablation-ema_control-p0.1:student``.
+
+Diagnostic only; the command behind results/view_f1.md is printed there:
+
+    .venv/bin/python benchmarks/view_f1.py --views 4 \
+        --reference joint10_2000/ablation-ema_control-p0.1:student \
+        benchmarks/results/joint10_2000/cells/* benchmarks/results/joint10_2000_zero/cells/*
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from omnipq.data.store import read_folder
+from omnipq.experiments.grid import cell_model_file
+from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
+from omnipq.training.data import validation_scans
+from omnipq.training.predict import evaluate_model
+
+CELL_NAME = re.compile(r"^(?P<variant>.+)-s(?P<seed>\d+)$")
+
+
+class Scored(NamedTuple):
+    """One set of weights of one cell: ``f1`` in %, one entry per FPS view seed 0 .. V-1."""
+
+    key: str  # grid/cell-without-seed:weights
+    seed: int
+    f1: tuple[float, ...]
+
+
+def cell_key(cell: Path, weights: str) -> tuple[str, int]:
+    """``<results>/<grid>/cells/<variant>-s<seed>`` -> (``<grid>/<variant>:<weights>``, seed)."""
+    match = CELL_NAME.match(cell.name)
+    if match is None:
+        raise ValueError(f"{cell}: not a cell folder name (<variant>-s<seed>)")
+    return f"{cell.parent.parent.name}/{match['variant']}:{weights}", int(match["seed"])
+
+
+def paired(scored: list[Scored], reference: str) -> dict[str, dict[int, tuple[float, float]]]:
+    """key -> seed -> (difference on view 0, difference on the mean over views), in F1
+    points, for every key but ``reference`` against the reference of the same seed."""
+    base = {s.seed: s.f1 for s in scored if s.key == reference}
+    if not base:
+        raise ValueError(f"no cell scored as the reference {reference!r}")
+    out: dict[str, dict[int, tuple[float, float]]] = {}
+    for s in scored:
+        if s.key == reference or s.seed not in base:
+            continue
+        ref = base[s.seed]
+        out.setdefault(s.key, {})[s.seed] = (
+            s.f1[0] - ref[0],
+            float(np.mean(s.f1)) - float(np.mean(ref)),
+        )
+    return out
+
+
+def mean_and_spread(differences: list[float]) -> str:
+    """``+m.m (s.d. s.s)`` over seeds, the sample s.d.; one seed has no spread."""
+    if len(differences) == 1:
+        return f"{differences[0]:+.1f}"
+    return f"{np.mean(differences):+.1f} (s.d. {np.std(differences, ddof=1):.1f})"
+
+
+def score_cell(cell: Path, views: int) -> list[Scored]:
+    checkpoint = cell_model_file(cell)
+    kinds = ["student", "teacher"] if checkpoint_has_teacher(checkpoint) else ["student"]
+    out = []
+    for weights in kinds:
+        model, config = load_model_for_inference(checkpoint, "cpu", weights)
+        scans = validation_scans(read_folder(config.data.val).scans, config.data)
+        f1 = tuple(
+            100 * evaluate_model(model, scans, config.model, config.eval, view_seed=v).f1
+            for v in range(views)
+        )
+        out.append(Scored(*cell_key(cell, weights), f1))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("cells", nargs="+", type=Path, help="cell folders with a checkpoint")
+    parser.add_argument("--views", type=int, default=4, help="FPS view seeds 0 .. V-1")
+    parser.add_argument("--reference", default="", help="the key every other is paired with")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"F1 % on the val split, each room scored on FPS view seeds 0 .. {args.views - 1}")
+    print("(seed 0 is the protocol's view).")
+    print()
+    header = " | ".join(f"view {v}" for v in range(args.views))
+    print(f"| weights | seed | {header} | mean | s.d. over views |")
+    print("|---|---|" + "---|" * args.views + "---|---|")
+    scored = []
+    for cell in sorted(args.cells):
+        for s in score_cell(cell, args.views):
+            scored.append(s)
+            cells = " | ".join(f"{f:.1f}" for f in s.f1)
+            print(
+                f"| {s.key} | {s.seed} | {cells} | {np.mean(s.f1):.1f} | {np.std(s.f1):.1f} |",
+                flush=True,
+            )
+    if not args.reference:
+        return
+    print()
+    print(f"Paired by seed against {args.reference}, in F1 points: on the protocol's view")
+    print("(view 0) and on the mean over views; the mean over seeds and its s.d.")
+    print()
+    print("| weights | per seed, view 0 | per seed, mean of views | mean, view 0 | mean, views |")
+    print("|---|---|---|---|---|")
+    for key, by_seed in sorted(paired(scored, args.reference).items()):
+        seeds = sorted(by_seed)
+        first = [by_seed[s][0] for s in seeds]
+        averaged = [by_seed[s][1] for s in seeds]
+        print(
+            f"| {key} | {' / '.join(f'{d:+.1f}' for d in first)} | "
+            f"{' / '.join(f'{d:+.1f}' for d in averaged)} | "
+            f"{mean_and_spread(first)} | {mean_and_spread(averaged)} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
