@@ -22,6 +22,7 @@ Diagnostic only; the command behind results/view_f1.md is printed there:
 from __future__ import annotations
 
 import argparse
+import json
 import re
 from pathlib import Path
 from typing import NamedTuple
@@ -72,6 +73,14 @@ def paired(scored: list[Scored], reference: str) -> dict[str, dict[int, tuple[fl
     return out
 
 
+def save_scores(path: Path, scored: list[Scored]) -> None:
+    path.write_text(json.dumps([s._asdict() for s in scored], indent=1) + "\n")
+
+
+def load_scores(path: Path) -> list[Scored]:
+    return [Scored(r["key"], int(r["seed"]), tuple(r["f1"])) for r in json.loads(path.read_text())]
+
+
 def mean_and_spread(differences: list[float]) -> str:
     """``+m.m (s.d. s.s)`` over seeds, the sample s.d.; one seed has no spread."""
     if len(differences) == 1:
@@ -96,9 +105,13 @@ def score_cell(cell: Path, views: int) -> list[Scored]:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("cells", nargs="+", type=Path, help="cell folders with a checkpoint")
+    parser.add_argument("cells", nargs="*", type=Path, help="cell folders with a checkpoint")
     parser.add_argument("--views", type=int, default=4, help="FPS view seeds 0 .. V-1")
     parser.add_argument("--reference", default="", help="the key every other is paired with")
+    parser.add_argument(
+        "--load", type=Path, help="scores written earlier with --save, listed and paired too"
+    )
+    parser.add_argument("--save", type=Path, help="write every score listed here as JSON")
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"F1 % on the val split, each room scored on FPS view seeds 0 .. {args.views - 1}")
@@ -107,15 +120,19 @@ def main() -> None:
     header = " | ".join(f"view {v}" for v in range(args.views))
     print(f"| weights | seed | {header} | mean | s.d. over views |")
     print("|---|---|" + "---|" * args.views + "---|---|")
+    earlier = [] if args.load is None else load_scores(args.load)
     scored = []
-    for cell in sorted(args.cells):
-        for s in score_cell(cell, args.views):
-            scored.append(s)
-            cells = " | ".join(f"{f:.1f}" for f in s.f1)
-            print(
-                f"| {s.key} | {s.seed} | {cells} | {np.mean(s.f1):.1f} | {np.std(s.f1):.1f} |",
-                flush=True,
-            )
+    for s in earlier + [s for cell in sorted(args.cells) for s in score_cell(cell, args.views)]:
+        if len(s.f1) != args.views:
+            raise SystemExit(f"{args.load}: {s.key} seed {s.seed} has {len(s.f1)} views")
+        scored.append(s)
+        cells = " | ".join(f"{f:.1f}" for f in s.f1)
+        print(
+            f"| {s.key} | {s.seed} | {cells} | {np.mean(s.f1):.1f} | {np.std(s.f1):.1f} |",
+            flush=True,
+        )
+    if args.save is not None:
+        save_scores(args.save, scored)
     if not args.reference:
         return
     print()

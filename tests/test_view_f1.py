@@ -64,3 +64,12 @@ def test_cells_pair_by_seed_within_their_grid_and_weights(view_f1):
     assert view_f1.mean_and_spread([5.0, -2.0]) == "+1.5 (s.d. 4.9)"
     with pytest.raises(ValueError, match="no cell scored as the reference"):
         view_f1.paired(scored, "g/other:student")
+
+
+def test_saved_scores_load_back_equal(view_f1, tmp_path):
+    scored = [
+        view_f1.Scored("g/base:student", 3, (10.25, 14.5)),
+        view_f1.Scored("g/m:t", 0, (1.0,)),
+    ]
+    view_f1.save_scores(tmp_path / "scores.json", scored)
+    assert view_f1.load_scores(tmp_path / "scores.json") == scored
