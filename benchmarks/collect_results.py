@@ -29,6 +29,7 @@ SECTIONS = [
     ("score_threshold", "Quadness scores: precision and recall above each score threshold"),
     ("score_support", "The points behind each kept quad: false-positive kinds and coverage"),
     ("equivariance", "QMT's own objective: how far each model's walls agree with themselves"),
+    ("view_f1", "How much of a cell's F1 is its one evaluation view (the joint grid's cells)"),
     (
         "long10_pick/semi",
         "Which quad GMF refits: qmt_gmf_grow against qmt_gmf_grow_best (grid long10_pick)",

@@ -109,7 +109,11 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=4, help="FPS view seeds 0 .. V-1")
     parser.add_argument("--reference", default="", help="the key every other is paired with")
     parser.add_argument(
-        "--load", type=Path, help="scores written earlier with --save, listed and paired too"
+        "--load",
+        type=Path,
+        action="append",
+        default=[],
+        help="scores written earlier with --save, listed and paired too (repeatable)",
     )
     parser.add_argument("--save", type=Path, help="write every score listed here as JSON")
     args = parser.parse_args()
@@ -120,11 +124,11 @@ def main() -> None:
     header = " | ".join(f"view {v}" for v in range(args.views))
     print(f"| weights | seed | {header} | mean | s.d. over views |")
     print("|---|---|" + "---|" * args.views + "---|---|")
-    earlier = [] if args.load is None else load_scores(args.load)
+    earlier = [s for path in args.load for s in load_scores(path)]
     scored = []
     for s in earlier + [s for cell in sorted(args.cells) for s in score_cell(cell, args.views)]:
         if len(s.f1) != args.views:
-            raise SystemExit(f"{args.load}: {s.key} seed {s.seed} has {len(s.f1)} views")
+            raise SystemExit(f"{s.key} seed {s.seed}: {len(s.f1)} views, not {args.views}")
         scored.append(s)
         cells = " | ".join(f"{f:.1f}" for f in s.f1)
         print(
