@@ -57,7 +57,7 @@ SECTIONS = [
     ),
     (
         "joint10_2000_zero/semi",
-        "joint10_2000's batches without the unlabelled terms: QMT at weight 0 (joint10_2000_zero)",
+        "joint10_2000's EMA control on other dropout masks: QMT at weight 0 (joint10_2000_zero)",
     ),
     ("omni_1000/semi", "The omni row over 1000 continuation steps (grid omni_1000, seeds 0-2)"),
     (

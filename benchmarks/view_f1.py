@@ -22,6 +22,8 @@ Diagnostic only; the command behind results/view_f1.md is printed there:
 from __future__ import annotations
 
 import argparse
+import functools
+import itertools
 import json
 import re
 from pathlib import Path
@@ -30,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from omnipq.config import DataConfig
 from omnipq.data.store import read_folder
 from omnipq.experiments.grid import cell_model_file
 from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
@@ -88,13 +91,19 @@ def mean_and_spread(differences: list[float]) -> str:
     return f"{np.mean(differences):+.1f} (s.d. {np.std(differences, ddof=1):.1f})"
 
 
+@functools.cache
+def val_scans(data: DataConfig) -> tuple:
+    """The val split of ``data``, read once per data section (every cell of a grid shares it)."""
+    return tuple(validation_scans(read_folder(data.val).scans, data))
+
+
 def score_cell(cell: Path, views: int) -> list[Scored]:
     checkpoint = cell_model_file(cell)
     kinds = ["student", "teacher"] if checkpoint_has_teacher(checkpoint) else ["student"]
     out = []
     for weights in kinds:
         model, config = load_model_for_inference(checkpoint, "cpu", weights)
-        scans = validation_scans(read_folder(config.data.val).scans, config.data)
+        scans = val_scans(config.data)
         f1 = tuple(
             100 * evaluate_model(model, scans, config.model, config.eval, view_seed=v).f1
             for v in range(views)
@@ -126,7 +135,8 @@ def main() -> None:
     print("|---|---|" + "---|" * args.views + "---|---|")
     earlier = [s for path in args.load for s in load_scores(path)]
     scored = []
-    for s in earlier + [s for cell in sorted(args.cells) for s in score_cell(cell, args.views)]:
+    new = (s for cell in sorted(args.cells) for s in score_cell(cell, args.views))
+    for s in itertools.chain(earlier, new):  # new cells are printed as they are scored
         if len(s.f1) != args.views:
             raise SystemExit(f"{s.key} seed {s.seed}: {len(s.f1)} views, not {args.views}")
         scored.append(s)
