@@ -11,6 +11,7 @@ from omnipq.data.preprocess import (
     fps_start_index,
     prepare_views,
     sample_scan,
+    select_points,
     transform_scan,
 )
 from omnipq.data.scan import Scan, validate_scan
@@ -121,6 +122,23 @@ def test_prepare_views_are_two_different_fps_subsets():
         assert covering_radius(scan.points, idx(view)) < 0.8 * covering_radius(scan.points, rand)
     a, b = prepare_views(scan, 400, seed=0)
     np.testing.assert_array_equal(a.points, student.points)
+    np.testing.assert_array_equal(b.points, teacher.points)
+
+
+def test_prepare_views_student_is_the_teacherless_sample():
+    """The student view is sample_scan's with the same seed, and the teacher view starts
+    elsewhere, for every seed (a 2-point scan included, where only one other start exists)."""
+    scan = _scan()
+    for seed in range(20):
+        student, teacher = prepare_views(scan, 300, seed)
+        np.testing.assert_array_equal(student.points, sample_scan(scan, 300, seed).points)
+        assert not np.array_equal(student.points, teacher.points)
+    pair = select_points(scan, np.array([0, 1]))
+    for seed in range(10):
+        student, teacher = prepare_views(pair, 1, seed)
+        assert {tuple(student.points[0]), tuple(teacher.points[0])} == {
+            tuple(p) for p in pair.points
+        }
 
 
 def test_ensure_normals_adds_unit_normals_once():

@@ -210,9 +210,8 @@ def test_qmt_at_weight_zero_is_the_ema_control_but_for_the_dropout_stream():
     is a mean over the labelled scans' positives), so with dropout off it takes the EMA
     control's steps up to float rounding. With dropout on, the masks are drawn over the whole
     batch, so the labelled scans get other masks than in the control from the first step: the
-    two are one training on two random streams. Both read the experiments' view cache: without
-    it a labelled scan's student sample is drawn apart from a teacher view's in one method and
-    alone in the other."""
+    two are one training on two random streams. Both read a view cache, as the experiments do
+    (the labelled samples are the same without one too: test_view_cache.py)."""
     labelled, unlabelled = rooms(num_labelled=2, num_unlabelled=2)
     for dropout in (0.0, 0.1):
         configs = [tiny_config("supervised_ema", dropout), tiny_config("qmt", dropout)]

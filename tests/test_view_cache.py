@@ -69,3 +69,33 @@ def test_student_and_teacher_views_differ_with_cache(tmp_path):
     np.testing.assert_array_equal(
         stream.batch_at(3).student_view.points, stream.batch_at(3).student_view.points
     )
+
+
+def test_labelled_student_samples_do_not_depend_on_the_teacher_view(tmp_path):
+    """One seed, with and without a teacher view: the labelled scans' student inputs are the
+    same samples, so a baseline and a teacher method on that seed are sample-paired. Checked
+    without a cache (each visit draws fresh FPS views) and with one."""
+    labelled = [_scan(f"l{i}") for i in range(3)]
+    unlabelled = [_scan(f"u{i}", labelled=False) for i in range(3)]
+    for cache in (None, ViewCache(4, 256, 0, str(tmp_path))):
+        streams = [
+            StepInputStream(
+                labelled,
+                unlabelled if teacher else [],
+                num_points=256,
+                batch_size=2,
+                num_unlabelled=2 if teacher else 0,
+                with_teacher_view=teacher,
+                seed=5,
+                prefetch=False,
+                view_cache=cache,
+            )
+            for teacher in (False, True)
+        ]
+        for step in (0, 1, 4):  # step 4 is in the third pass over the three labelled scans
+            alone, with_teacher = (s.batch_at(step) for s in streams)
+            assert alone.teacher_view is None and with_teacher.teacher_view.size == 4
+            assert with_teacher.student_view.scan_ids[:2] == alone.student_view.scan_ids
+            np.testing.assert_array_equal(
+                with_teacher.student_view.points[:2].numpy(), alone.student_view.points.numpy()
+            )

@@ -65,12 +65,20 @@ def sample_scan(scan: Scan, num_points: int, seed: int) -> Scan:
 
 
 def prepare_views(scan: Scan, num_points: int, seed: int) -> tuple[Scan, Scan]:
-    """(student view, teacher view): two FPS subsamples from two distinct start points."""
-    rng = np.random.default_rng(seed)
-    student_seed, teacher_seed = (int(s) for s in rng.integers(2**31, size=2))
-    starts = rng.choice(scan.num_points, size=min(2, scan.num_points), replace=False)
-    student = farthest_point_indices(scan.points, num_points, student_seed, int(starts[0]))
-    teacher = farthest_point_indices(scan.points, num_points, teacher_seed, int(starts[-1]))
+    """(student view, teacher view): two FPS subsamples from two distinct start points.
+
+    The student view is ``sample_scan(scan, num_points, seed)``, the sample a run without a
+    teacher takes with the same seed, so a labelled scan's student input does not depend on
+    whether the method also draws a teacher view: a baseline and a teacher method on one seed
+    train on the same labelled samples. The teacher's seed is derived from ``seed``.
+    """
+    n = scan.num_points
+    teacher_seed = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
+    start = fps_start_index(n, seed)
+    # Any other point: an offset in [1, n - 1] from the student's start (the same one when n = 1).
+    other = (start + 1 + fps_start_index(n - 1, teacher_seed)) % n if n > 1 else start
+    student = farthest_point_indices(scan.points, num_points, seed, start)
+    teacher = farthest_point_indices(scan.points, num_points, teacher_seed, other)
     return select_points(scan, student), select_points(scan, teacher)
 
 
