@@ -59,6 +59,10 @@ SECTIONS = [
         "joint10_2000_zero/semi",
         "joint10_2000's EMA control on other dropout masks: QMT at weight 0 (joint10_2000_zero)",
     ),
+    (
+        "omni_joint_2000/semi",
+        "The omni row trained jointly from a random initialisation, 2000 steps (omni_joint_2000)",
+    ),
     ("omni_1000/semi", "The omni row over 1000 continuation steps (grid omni_1000, seeds 0-2)"),
     (
         "omni_1000_eq10/semi",
