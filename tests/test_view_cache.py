@@ -92,7 +92,7 @@ def test_labelled_student_samples_do_not_depend_on_the_teacher_view(tmp_path):
             )
             for teacher in (False, True)
         ]
-        for step in (0, 1, 4):  # step 4 is in the third pass over the three labelled scans
+        for step in (0, 1, 4):  # step 4 draws from the third and fourth passes over the set
             alone, with_teacher = (s.batch_at(step) for s in streams)
             assert alone.teacher_view is None and with_teacher.teacher_view.size == 4
             assert with_teacher.student_view.scan_ids[:2] == alone.student_view.scan_ids
