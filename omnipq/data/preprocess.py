@@ -77,9 +77,8 @@ def prepare_views(scan: Scan, num_points: int, seed: int) -> tuple[Scan, Scan]:
     start = fps_start_index(n, seed)
     # Any other point: an offset in [1, n - 1] from the student's start (the same one when n = 1).
     other = (start + 1 + fps_start_index(n - 1, teacher_seed)) % n if n > 1 else start
-    student = farthest_point_indices(scan.points, num_points, seed, start)
     teacher = farthest_point_indices(scan.points, num_points, teacher_seed, other)
-    return select_points(scan, student), select_points(scan, teacher)
+    return sample_scan(scan, num_points, seed), select_points(scan, teacher)
 
 
 def ensure_normals(scan: Scan, k: int = 30) -> Scan:
