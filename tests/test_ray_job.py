@@ -147,7 +147,7 @@ def test_submitted_smoke_job_succeeds(head, tmp_path):
     assert (Path(summary["checkpoint"]) / "state.pt").is_file()
     assert (tmp_path / "smoke" / "summary.json").is_file()
     # Every series the dashboard queries was exported by the workers: Ray 2.61 names them
-    # ray_<name> plus the unit suffix "_1" of a dimensionless OpenTelemetry metric.
+    # ray_<name> (opentelemetry-exporter-prometheus 0.67b1, pinned in pyproject.toml).
     time.sleep(12)  # one more export interval after the last step
     scraper.done.set()
     scraper.join(timeout=10)
