@@ -153,7 +153,10 @@ def test_submitted_smoke_job_succeeds(head, tmp_path):
     scraper.join(timeout=10)
     dashboard = (REPO / "cluster" / "grafana_dashboard.json").read_text()
     plotted = set(re.findall(r"ray_omnipq_[a-z0-9_]*[a-z0-9]", dashboard))
-    assert len(plotted) >= 10 and plotted <= scraper.names, sorted(plotted - scraper.names)
+    exported = sorted(n for n in scraper.names if n.startswith("ray_omnipq"))
+    assert len(plotted) >= 10 and plotted <= scraper.names, (
+        f"plotted, not exported: {sorted(plotted - scraper.names)}; exported: {exported}"
+    )
 
 
 @pytest.mark.s3
