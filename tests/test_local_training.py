@@ -145,17 +145,41 @@ def test_parse_overrides_reads_toml_literals():
     }
 
 
+def gmf_job(dataset, tmp_path: Path, method: str) -> JobConfig:
+    """``job`` with every teacher quad eligible for a refit (the tiny model's scores are low)."""
+    config = job(dataset, tmp_path, method, eval_every=2)
+    return replace(config, semi=replace(config.semi, gmf_min_score=0.0))
+
+
+def read_lines(config: JobConfig) -> list[dict]:
+    return [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
 @pytest.mark.slow
-def test_resume_is_an_exact_continuation(dataset, tmp_path):
-    straight = job(dataset, tmp_path / "a")
+@pytest.mark.parametrize("method", ["qmt", "qmt_gmf"])
+def test_resume_is_an_exact_continuation(dataset, tmp_path, method):
+    # eval_every=2 puts an eval line at the checkpoint's step and one after it.
+    straight = gmf_job(dataset, tmp_path / "a", method)
     summary = train_local(straight, resume=False, progress=False)
     assert summary["steps"] == 6 and summary["num_bad_files"] == 1
+    if method == "qmt_gmf":  # the refits draw random quantiles: they must be used here
+        assert summary["pseudo_labels"]["accepted"] > 0
 
-    split = job(dataset, tmp_path / "b")
+    # A crash between checkpoints: the run got to step 5, its last checkpoint is step 3's.
+    split = gmf_job(dataset, tmp_path / "b", method)
     first = train_local(split, resume=False, progress=False, max_steps_this_run=3)
     assert first["steps"] == 3 and not first["finished"]
+    kept = (split.run_dir / "checkpoint.pt").read_bytes()
+    train_local(split, resume=True, progress=False, max_steps_this_run=2)
+    (split.run_dir / "checkpoint.pt").write_bytes(kept)
     second = train_local(split, resume=True, progress=False)
     assert second["resumed_from"] == 3 and second["steps"] == 6
+
+    # The log of the resumed run is the uninterrupted run's: no step twice, none missing.
+    strip = {"step_seconds", "data_seconds", "seconds"}
+    assert [{k: v for k, v in x.items() if k not in strip} for x in read_lines(split)] == [
+        {k: v for k, v in x.items() if k not in strip} for x in read_lines(straight)
+    ]
 
     def final(config):
         payload = torch.load(config.run_dir / "checkpoint.pt", weights_only=True)
@@ -166,12 +190,6 @@ def test_resume_is_an_exact_continuation(dataset, tmp_path):
         for key in a:
             torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
 
-    def losses(config):
-        lines = [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
-        return {x["step"]: x["loss"] for x in lines if x["kind"] == "train"}
-
-    a, b = losses(straight), losses(split)
-    assert [a[k] for k in range(3, 6)] == [b[k] for k in range(3, 6)]
     assert summary["final_eval"] == second["final_eval"]
 
 

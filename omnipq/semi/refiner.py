@@ -136,6 +136,14 @@ class InProcessRefiner:
         done, self._done = self._done, []
         return done
 
+    def generator_state(self) -> torch.Tensor:
+        """The state of the refits' random draws (the K_s size quantiles), for a checkpoint:
+        a run resumed with it refits exactly as the uninterrupted run would have."""
+        return self._generator.get_state()
+
+    def restore_generator(self, state: torch.Tensor) -> None:
+        self._generator.set_state(state)
+
     @property
     def queue_depth(self) -> int:
         return 0  # nothing is ever pending: submit finished the work

@@ -16,6 +16,7 @@ import torch
 
 from omnipq.config import JobConfig, load_config, parse_overrides, uses_gmf
 from omnipq.monitoring.sink import MetricsSink, NullSink
+from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
 from omnipq.training.checkpoint import (
     initialize_from_checkpoint,
     load_checkpoint,
@@ -36,11 +37,33 @@ from omnipq.training.step import train_step
 log = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint.pt"
+GMF_GENERATOR = "gmf_generator"  # the checkpoint's ``extra`` key of the refits' RNG state
 
 
 def _write_line(path: Path, record: dict) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(record) + "\n")
+
+
+def _drop_lines_after(path: Path, step: int) -> int:
+    """Keep the log a resume from ``step``'s checkpoint would have written: the train lines
+    of steps before ``step`` and the eval lines up to it (a step's eval is written before its
+    checkpoint). Lines past it came from a run that stopped between checkpoints; the resumed
+    run logs those steps again. Returns how many lines were dropped."""
+    if not path.exists():
+        return 0
+    lines = path.read_text().splitlines()
+    kept = []
+    for line in lines:
+        record = json.loads(line)
+        last = step - 1 if record.get("kind") == "train" else step
+        if record.get("step", -1) <= last:
+            kept.append(line)
+    if len(kept) < len(lines):
+        temporary = path.with_suffix(".jsonl.tmp")
+        temporary.write_text("".join(x + "\n" for x in kept))
+        temporary.replace(path)
+    return len(lines) - len(kept)
 
 
 def _evaluate(state: TrainState, data: LocalData, config: JobConfig) -> EvalResult | None:
@@ -52,11 +75,9 @@ def _evaluate(state: TrainState, data: LocalData, config: JobConfig) -> EvalResu
     return evaluate_model(model, data.val, config.model, config.eval, config.train.batch_size)
 
 
-def _build_refiner(config: JobConfig):
+def _build_refiner(config: JobConfig) -> tuple[InProcessRefiner | None, PseudoLabelBank | None]:
     if not uses_gmf(config.semi.method):
         return None, None
-    from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
-
     return InProcessRefiner(config.semi, seed=config.train.seed), PseudoLabelBank()
 
 
@@ -94,18 +115,34 @@ def train_local(
 
     data = load_local_data(config, progress=progress)
     state = build_train_state(config, device)
+    refiner, bank = _build_refiner(config)
     resumed_from = None
     if resume and checkpoint_path.exists():
-        load_checkpoint(checkpoint_path, state)
+        extra = load_checkpoint(checkpoint_path, state)
         resumed_from = state.step
-        log.info("resumed %s at step %d", checkpoint_path, state.step)
+        if refiner is not None:
+            if GMF_GENERATOR in extra:
+                refiner.restore_generator(extra[GMF_GENERATOR])
+            else:  # a checkpoint written before the refit draws were stored
+                log.warning(
+                    "%s holds no GMF generator state: the refits after step %d draw other "
+                    "size quantiles than an uninterrupted run",
+                    checkpoint_path,
+                    state.step,
+                )
+        dropped = _drop_lines_after(metrics_path, state.step)
+        log.info(
+            "resumed %s at step %d (%d log lines past it dropped)",
+            checkpoint_path,
+            state.step,
+            dropped,
+        )
     else:
         if metrics_path.exists():
             metrics_path.unlink()
         if train.init_checkpoint:
             initialize_from_checkpoint(train.init_checkpoint, state)
             log.info("initialised from %s", train.init_checkpoint)
-    refiner, bank = _build_refiner(config)
     stream = StepInputStream.from_config(data, config, start_step=state.step)
 
     stop_at = train.num_steps
@@ -159,7 +196,7 @@ def train_local(
                         metrics_path, {"kind": "eval", "step": state.step, **result.as_dict()}
                     )
             if train.checkpoint_every > 0 and state.step % train.checkpoint_every == 0:
-                _checkpoint(checkpoint_path, state, sink)
+                _checkpoint(checkpoint_path, state, sink, refiner)
     finally:
         stream.close()
         if bar is not None:
@@ -167,7 +204,7 @@ def train_local(
         if refiner is not None:
             refiner.close()
     seconds = time.perf_counter() - started
-    _checkpoint(checkpoint_path, state, sink)
+    _checkpoint(checkpoint_path, state, sink, refiner)
     steps_run = state.step - first_step
     scans_per_step = stream.batch_size + stream.num_unlabelled
     summary = {
@@ -200,10 +237,15 @@ def train_local(
     return summary
 
 
-def _checkpoint(path: Path, state: TrainState, sink: MetricsSink) -> None:
+def _checkpoint(
+    path: Path, state: TrainState, sink: MetricsSink, refiner: InProcessRefiner | None
+) -> None:
     started = time.perf_counter()
     # The data position is the step (the stream is a function of it); stored for readers.
-    save_checkpoint(path, state, extra={"data_step": state.step})
+    extra: dict = {"data_step": state.step}
+    if refiner is not None:
+        extra[GMF_GENERATOR] = refiner.generator_state()
+    save_checkpoint(path, state, extra=extra)
     sink.observe_checkpoint(time.perf_counter() - started)
 
 
