@@ -145,8 +145,9 @@ def test_parse_overrides_reads_toml_literals():
     }
 
 
-def gmf_job(dataset, tmp_path: Path, method: str) -> JobConfig:
-    """``job`` with every teacher quad eligible for a refit (the tiny model's scores are low)."""
+def resume_job(dataset, tmp_path: Path, method: str) -> JobConfig:
+    """``job`` with an eval every 2 steps and every teacher quad eligible for a GMF refit (the
+    tiny model's scores are low)."""
     config = job(dataset, tmp_path, method, eval_every=2)
     return replace(config, semi=replace(config.semi, gmf_min_score=0.0))
 
@@ -159,14 +160,14 @@ def read_lines(config: JobConfig) -> list[dict]:
 @pytest.mark.parametrize("method", ["qmt", "qmt_gmf"])
 def test_resume_is_an_exact_continuation(dataset, tmp_path, method):
     # eval_every=2 puts an eval line at the checkpoint's step and one after it.
-    straight = gmf_job(dataset, tmp_path / "a", method)
+    straight = resume_job(dataset, tmp_path / "a", method)
     summary = train_local(straight, resume=False, progress=False)
     assert summary["steps"] == 6 and summary["num_bad_files"] == 1
     if method == "qmt_gmf":  # the refits draw random quantiles: they must be used here
         assert summary["pseudo_labels"]["accepted"] > 0
 
     # A crash between checkpoints: the run got to step 5, its last checkpoint is step 3's.
-    split = gmf_job(dataset, tmp_path / "b", method)
+    split = resume_job(dataset, tmp_path / "b", method)
     first = train_local(split, resume=False, progress=False, max_steps_this_run=3)
     assert first["steps"] == 3 and not first["finished"]
     kept = (split.run_dir / "checkpoint.pt").read_bytes()
