@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 ray = pytest.importorskip("ray")
 
@@ -171,9 +172,46 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
     (at_restore,) = [row for row in history if row["step"] == restored and row["attempt"] == 1]
     assert summary.metrics["restored_teacher_digest"] == at_restore["teacher_digest"]
     assert summary.metrics["restored_student_digest"] == at_restore["student_digest"]
+    # ... and so did each rank's refit draws: the restarted refiners hold the generator
+    # states the checkpoint's report gathered, which had moved on from their seeds.
+    seeded = trainer.generators_digest(
+        [
+            torch.Generator()
+            .manual_seed(config.train.seed + trainer.RANK_SEED_STRIDE * r)
+            .get_state()
+            for r in range(2)
+        ]
+    )
+    assert at_restore["gmf_generator_digest"] not in ("", seeded)
+    assert summary.metrics["restored_gmf_generator_digest"] == at_restore["gmf_generator_digest"]
     # The restarted group's datasets start at the restored step's data position.
     starts = summary.ledger.data_starts
     assert [step for _, step in starts] == [0] * (len(starts) // 2) + [restored] * (
         len(starts) // 2
     )
     assert summary.metrics["teacher_identical"]
+
+
+def test_each_rank_gets_its_own_refit_draws_back(caplog):
+    """A restarted rank's refiner draws on from the checkpoint's state of that rank."""
+    from omnipq.config import SemiConfig
+    from omnipq.distributed import trainer
+    from omnipq.semi.refiner import InProcessRefiner
+
+    moved = [torch.Generator().manual_seed(10 + r) for r in range(2)]
+    for r, g in enumerate(moved):
+        torch.rand(3 + r, generator=g)  # as refits would have drawn before the checkpoint
+    states = [g.get_state() for g in moved]
+    extra = {trainer.GMF_GENERATORS: states}
+
+    refiner = InProcessRefiner(SemiConfig(), seed=99)
+    trainer._restore_generator(refiner, extra, rank=1, world=2)
+    assert torch.equal(refiner.generator_state(), states[1])
+    assert trainer.generators_digest(states) != trainer.generators_digest(states[::-1])
+
+    # Another world size: rank r's draws do not exist, so the seed's stay (and it says so).
+    fresh = InProcessRefiner(SemiConfig(), seed=99)
+    seeded = fresh.generator_state()
+    trainer._restore_generator(fresh, extra, rank=1, world=3)
+    assert torch.equal(fresh.generator_state(), seeded)
+    assert "2 GMF generator states for 3 ranks" in caplog.text

@@ -11,6 +11,7 @@ barrier). Re-running a job with the same name resumes from its last checkpoint.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -48,6 +49,8 @@ log = logging.getLogger(__name__)
 CHECKPOINT_FILE = "state.pt"
 HISTORY_FILE = "metrics.jsonl"
 RANK_SEED_STRIDE = 7919  # per-rank offset of the step generator's seed
+# The checkpoint's ``extra`` key of the synchronous refiners' RNG states, one per rank.
+GMF_GENERATORS = "gmf_generators"
 
 
 # ---------------------------------------------------------------- worker side
@@ -136,6 +139,31 @@ def _build_refiner(config: JobConfig, rank: int):
     return InProcessRefiner(config.semi, seed=seed), PseudoLabelBank(), "sync-in-process"
 
 
+def generators_digest(states: list) -> str:
+    """SHA-256 of the ranks' refit generator states (rank order); "" when there are none."""
+    if not states:
+        return ""
+    digest = hashlib.sha256()
+    for s in states:
+        digest.update(s.contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _restore_generator(refiner, extra: dict, rank: int, world: int) -> None:
+    """Give this rank's synchronous refiner the draws it had at the checkpoint, so the refits
+    after a restore take the size quantiles the uninterrupted run would have taken."""
+    states = extra.get(GMF_GENERATORS)
+    if states is None or len(states) != world:
+        log.warning(
+            "the checkpoint holds %s GMF generator states for %d ranks: the refits after the "
+            "restore draw other size quantiles than an uninterrupted run",
+            "no" if states is None else len(states),
+            world,
+        )
+        return
+    refiner.restore_generator(states[rank])
+
+
 def _restore(state, checkpoint) -> dict:
     from omnipq.training.checkpoint import load_checkpoint
 
@@ -190,6 +218,7 @@ def train_worker(loop_config: dict) -> None:
         "restored_teacher_digest": (
             module_digest(state.teacher) if checkpoint and state.teacher is not None else ""
         ),
+        "restored_gmf_generator_digest": "",  # set once the refiner is built, below
     }
     seed_everything(config.train.seed + RANK_SEED_STRIDE * rank + state.step)
     state.student = ray.train.torch.prepare_model(state.student)
@@ -206,6 +235,13 @@ def train_worker(loop_config: dict) -> None:
         per_step = config.semi.unlabelled_per_batch or config.train.batch_size
         unlabelled = CyclingShard(ray.train.get_dataset_shard(UNLABELLED), per_step, False)
     refiner, bank, gmf_mode = _build_refiner(config, rank)
+    # The actor pool's refits finish in any order, so only the synchronous refiners' draws
+    # are worth restoring; the digest is of the states the refiners now hold (a collective).
+    if hasattr(refiner, "restore_generator") and checkpoint is not None:
+        _restore_generator(refiner, extra, rank, world)
+        restored_digests["restored_gmf_generator_digest"] = generators_digest(
+            gather_objects(refiner.generator_state())
+        )
     sink = RayMetricsSink(rank=rank, run_name=config.run.name)
     totals = RankTotals()
     history: list[dict] = [dict(r) for r in extra.get("history", [])]
@@ -227,6 +263,10 @@ def train_worker(loop_config: dict) -> None:
             }
         )
         gathered = [json.loads(s) for s in gather_strings(local)]
+        # The synchronous refiners' draws (a collective, as every rank reports here).
+        generators = (
+            gather_objects(refiner.generator_state()) if hasattr(refiner, "generator_state") else []
+        )
         summed = RankTotals()
         for row in gathered:
             summed = summed.add(RankTotals(**row["totals"]))
@@ -249,11 +289,13 @@ def train_worker(loop_config: dict) -> None:
             "bank_identical": len({row["bank"] for row in gathered}) == 1,
             "worker_nodes": [row["node"] for row in gathered],
             "gmf_mode": gmf_mode,
+            "gmf_generator_digest": generators_digest(generators),
         }
         if is_rank0:
             history.append({k: v for k, v in metrics.items() if not isinstance(v, list | dict)})
         # The data position is the step (PositionedDataset); the history rides along.
-        _report(state, config, metrics, history, is_rank0, {"history": history}, sink)
+        stored = {"history": history} | ({GMF_GENERATORS: generators} if generators else {})
+        _report(state, config, metrics, history, is_rank0, stored, sink)
         last_reported = state.step
 
     try:
