@@ -34,6 +34,7 @@ from omnipq.semi.refiner import (
     RefinedQuad,
     RefineRequest,
     refine_request,
+    request_generator,
 )
 
 TRUE_WALL = np.array([0.0, 0.0, 1.25, 1.0, 0.0, 0.0, 4.0, 2.5])  # x = 0 plane, y in [-2, 2]
@@ -464,6 +465,34 @@ def test_refiner_protocol_and_bank():
     assert other.digest() == bank.digest() != before
     assert bank.lookup("scan_a", min_teacher_step=25) is None
     assert len(bank) == 1 and "scan_a" in bank
+
+
+def test_request_generator_keys_a_refits_draws_by_seed_scan_and_step():
+    rng = np.random.default_rng(11)
+    points, normals = _room_points(rng, 1500, 2000)
+    quad = np.array([0.05, 0.1, 1.2, 1.0, 0.0, 0.0, 3.6, 2.3], dtype=np.float32)
+    config = SemiConfig()  # the quantile size rule: sizes depend on the draws of tau
+
+    def request(scan_id: str, step: int) -> RefineRequest:
+        return RefineRequest(
+            scan_id, step, quad, points.astype(np.float32), normals.astype(np.float32)
+        )
+
+    def sizes(seed: int, scan_id: str, step: int) -> np.ndarray:
+        r = request(scan_id, step)
+        return refine_request(r, config, request_generator(seed, r)).quad[6:8]
+
+    first = sizes(3, "scan_a", 10)
+    # A fresh generator for the same request (another process, order or retry) draws alike.
+    np.testing.assert_array_equal(sizes(3, "scan_a", 10), first)
+    np.testing.assert_array_equal(
+        request_generator(3, request("scan_a", 10)).get_state(),
+        request_generator(3, request("scan_a", 10)).get_state(),
+    )
+    # Each key moves the draws: another seed, scan or step gives other size quantiles.
+    for other in [sizes(4, "scan_a", 10), sizes(3, "scan_b", 10), sizes(3, "scan_a", 11)]:
+        assert not np.array_equal(other, first)
+        np.testing.assert_allclose(other, first, rtol=0.1)  # the same wall, other tau
 
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

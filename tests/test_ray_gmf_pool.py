@@ -12,7 +12,13 @@ ray = pytest.importorskip("ray")
 
 from omnipq.config import RayConfig, SemiConfig  # noqa: E402
 from omnipq.distributed.gmf_pool import GmfActorPool  # noqa: E402
-from omnipq.semi.refiner import PseudoLabelBank, PseudoLabelRefiner, RefineRequest  # noqa: E402
+from omnipq.semi.refiner import (  # noqa: E402
+    PseudoLabelBank,
+    PseudoLabelRefiner,
+    RefineRequest,
+    refine_request,
+    request_generator,
+)
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -61,6 +67,17 @@ def drain(pool: GmfActorPool, expected: int, deadline_s: float = 120.0) -> list:
     return results
 
 
+def in_process_quads(requests: list[RefineRequest], seed: int) -> dict[str, np.ndarray]:
+    """The pure refit of each request with its own keyed draws, in this process."""
+    return {r.scan_id: refine_request(r, SEMI, request_generator(seed, r)).quad for r in requests}
+
+
+def assert_same_refits(results: list, expected: dict[str, np.ndarray]) -> None:
+    assert sorted(r.scan_id for r in results) == sorted(expected)
+    for result in results:
+        np.testing.assert_array_equal(result.quad, expected[result.scan_id])
+
+
 def test_pool_refines_like_the_closed_form_wall(ray_cluster):
     config = RayConfig(
         num_gmf_actors=2, cpus_per_gmf_actor=0.5, gmf_queue_size=8, gmf_timeout_s=120
@@ -86,6 +103,24 @@ def test_pool_refines_like_the_closed_form_wall(ray_cluster):
     bank = PseudoLabelBank()
     assert bank.update(results) == 4
     assert pool.stats.completed == 4 and pool.stats.mean_latency_s > 0
+    # Bit for bit the in-process refits: which actor computed a request does not matter.
+    assert_same_refits(results, in_process_quads(requests, seed=0))
+
+
+def test_a_refit_does_not_depend_on_the_pool_size_or_order(ray_cluster):
+    requests = [wall_request(f"o{i}", 5 + i, seed=20 + i) for i in range(3)]
+    config = RayConfig(
+        num_gmf_actors=1, cpus_per_gmf_actor=0.5, gmf_queue_size=8, gmf_timeout_s=120
+    )
+    pool = GmfActorPool(SEMI, config, seed=2)
+    pool.submit(requests[::-1])
+    results = drain(pool, 3)
+    pool.close()
+    expected = in_process_quads(requests, seed=2)
+    assert_same_refits(results, expected)
+    # The seed does move the draws (the test above would not notice a constant generator).
+    other = in_process_quads(requests, seed=3)
+    assert all(not np.array_equal(other[k], expected[k]) for k in expected)
 
 
 def test_queue_bound_drops_and_counts(ray_cluster):
@@ -127,3 +162,5 @@ def test_killed_actor_work_is_retried_on_another(ray_cluster):
     # One actor died: one replacement, however many of its requests fail (and in which poll).
     assert stats.actor_deaths == 1 and stats.retried >= 1
     assert all(r.quad is not None and abs(r.quad[0] - WALL_X) < 0.05 for r in results)
+    # A retried request refits exactly as it would have on the actor that died.
+    assert_same_refits(results, in_process_quads(requests, seed=0))

@@ -9,7 +9,11 @@ actor calls the pure ``refine_request``; the pool only schedules:
   not fit is dropped and counted (the step goes on without that pseudo-label);
 - timed out: a request older than ``gmf_timeout_s`` is abandoned and counted;
 - fault tolerant: when an actor dies its requests are resubmitted to another
-  actor (a replacement actor is started so the pool keeps its size).
+  actor (a replacement actor is started so the pool keeps its size);
+- reproducible per refit: a request's random draws (the K_s size quantiles) come from
+  ``request_generator(seed, request)``, so its refined quad does not depend on which actor
+  computes it, in which order, after how many retries, or whether the run was restored.
+  When a result arrives, and so the step that first uses it, still depends on timing.
 """
 
 from __future__ import annotations
@@ -19,7 +23,6 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
-import numpy as np
 import ray
 from ray.exceptions import GetTimeoutError, RayActorError
 
@@ -30,25 +33,18 @@ log = logging.getLogger(__name__)
 MAX_ATTEMPTS = 3  # one request survives two actor deaths
 
 
-def actor_seed(seed: int, index: int) -> int:
-    """The generator seed of the ``index``-th actor a pool started (replacements included)."""
-    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
-
-
 @ray.remote(max_restarts=0)
 class GmfActor:
-    """Holds the GMF config and a generator; refits one quad per call."""
+    """Holds the GMF config and the pool's seed; refits one quad per call."""
 
     def __init__(self, config: SemiConfig, seed: int):
-        import torch
-
         self.config = config
-        self.generator = torch.Generator().manual_seed(seed)
+        self.seed = seed
 
     def refine(self, request):
-        from omnipq.semi.refiner import refine_request
+        from omnipq.semi.refiner import refine_request, request_generator
 
-        return refine_request(request, self.config, self.generator)
+        return refine_request(request, self.config, request_generator(self.seed, request))
 
     def pid(self) -> int:
         import os
@@ -95,7 +91,8 @@ class GmfActorPool:
         config: the GMF hyper-parameters handed to ``refine_request``.
         ray_config: ``num_gmf_actors``, ``cpus_per_gmf_actor``, ``gmf_queue_size``,
             ``gmf_timeout_s``.
-        seed: actor ``i`` draws from a torch generator seeded with ``actor_seed(seed, i)``.
+        seed: a request's draws come from ``request_generator(seed, request)``; give every
+            rank's pool the job's seed, so a refit does not depend on the rank that asked.
     """
 
     def __init__(self, config: SemiConfig, ray_config: RayConfig, seed: int = 0):
@@ -106,7 +103,6 @@ class GmfActorPool:
         self.queue_size = ray_config.gmf_queue_size
         self.timeout_s = ray_config.gmf_timeout_s
         self.seed = seed
-        self._spawned = 0
         self.actors = [self._spawn() for _ in range(ray_config.num_gmf_actors)]
         self._in_flight: dict[ray.ObjectRef, _InFlight] = {}
         self.stats = GmfPoolStats()
@@ -115,11 +111,7 @@ class GmfActorPool:
     # -- scheduling
 
     def _spawn(self):
-        actor = GmfActor.options(num_cpus=self.num_cpus).remote(
-            self.config, actor_seed(self.seed, self._spawned)
-        )
-        self._spawned += 1
-        return actor
+        return GmfActor.options(num_cpus=self.num_cpus).remote(self.config, self.seed)
 
     def _least_loaded(self, exclude: int | None = None) -> int:
         load = [0] * len(self.actors)

@@ -127,15 +127,17 @@ def _build_refiner(config: JobConfig, rank: int):
         return None, None, "none"
     from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
 
-    seed = config.train.seed + RANK_SEED_STRIDE * rank
     if config.semi.gmf_async:
         from omnipq.distributed.gmf_pool import GmfActorPool
 
+        # One seed on every rank: a request's refit is then the same whichever rank, actor or
+        # restored worker group computes it (the draws are keyed by the request).
         return (
-            RankSharedRefiner(GmfActorPool(config.semi, config.ray, seed=seed)),
+            RankSharedRefiner(GmfActorPool(config.semi, config.ray, seed=config.train.seed)),
             PseudoLabelBank(),
             "async-actor-pool",
         )
+    seed = config.train.seed + RANK_SEED_STRIDE * rank
     return InProcessRefiner(config.semi, seed=seed), PseudoLabelBank(), "sync-in-process"
 
 

@@ -89,6 +89,19 @@ def refine_request(
     )
 
 
+def request_generator(seed: int, request: RefineRequest) -> torch.Generator:
+    """A CPU generator that is a pure function of ``seed``, the request's scan and its
+    teacher step: refits computed from it are the same in any process, order or retry.
+
+    The asynchronous actor pool draws each refit from it; the synchronous refiner keeps one
+    generator for the whole run (its state is checkpointed instead)."""
+    scan = int.from_bytes(hashlib.sha256(request.scan_id.encode()).digest()[:8], "little")
+    entropy = [seed, request.teacher_step, scan]
+    return torch.Generator().manual_seed(
+        int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
+    )
+
+
 @runtime_checkable
 class PseudoLabelRefiner(Protocol):
     """Where refinement requests go and results come back from."""
