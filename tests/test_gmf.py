@@ -446,7 +446,7 @@ def test_refiner_protocol_and_bank():
     assert np.linalg.norm(good.quad[:3] - TRUE_WALL[:3]) < np.linalg.norm(quad[:3] - TRUE_WALL[:3])
     assert bad.quad is None and good.seconds > 0
     assert all(np.array_equal(r.teacher_quad, quad) for r in results)  # y_T travels with y_TR
-    # The same pure function the actors call gives the same answer with the same seed.
+    # The pure function behind both refiners gives the same answer from the same generator.
     again = refine_request(requests[0], config, torch.Generator().manual_seed(0))
     np.testing.assert_array_equal(again.quad, good.quad)
     refiner.close()
