@@ -480,6 +480,9 @@ def _plain(value):
 
 def validate_config(config: JobConfig) -> None:
     """Cross-field checks that a type alone cannot express."""
+    if config.train.seed < 0:
+        # Every derived stream (views, rank offsets, refit draws) goes through SeedSequence.
+        raise ConfigError(f"train.seed: {config.train.seed} is negative; use a seed >= 0")
     if config.semi.method not in SEMI_METHODS:
         raise ConfigError(f"semi.method: {config.semi.method!r} is not one of {SEMI_METHODS}")
     if config.loss.assignment not in ("center", "center_xy", "surface"):
