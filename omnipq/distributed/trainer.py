@@ -237,8 +237,8 @@ def train_worker(loop_config: dict) -> None:
         per_step = config.semi.unlabelled_per_batch or config.train.batch_size
         unlabelled = CyclingShard(ray.train.get_dataset_shard(UNLABELLED), per_step, False)
     refiner, bank, gmf_mode = _build_refiner(config, rank)
-    # The actor pool's refits finish in any order, so only the synchronous refiners' draws
-    # are worth restoring; the digest is of the states the refiners now hold (a collective).
+    # Only the synchronous refiners hold a run-long generator; the actor pool's draws are
+    # keyed by each request. The digest is of the states the refiners now hold (a collective).
     if hasattr(refiner, "restore_generator") and checkpoint is not None:
         _restore_generator(refiner, extra, rank, world)
         restored_digests["restored_gmf_generator_digest"] = generators_digest(

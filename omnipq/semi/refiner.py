@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from omnipq.config import SemiConfig
+from omnipq.seeds import derived_seed, scan_key
 from omnipq.semi.gmf import refine_walls_iteratively
 
 
@@ -95,11 +96,8 @@ def request_generator(seed: int, request: RefineRequest) -> torch.Generator:
 
     The asynchronous actor pool draws each refit from it; the synchronous refiner keeps one
     generator for the whole run (its state is checkpointed instead)."""
-    scan = int.from_bytes(hashlib.sha256(request.scan_id.encode()).digest()[:8], "little")
-    entropy = [seed, request.teacher_step, scan]
-    return torch.Generator().manual_seed(
-        int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
-    )
+    key = derived_seed(seed, request.teacher_step, scan_key(request.scan_id))
+    return torch.Generator().manual_seed(key)
 
 
 @runtime_checkable

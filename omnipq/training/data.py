@@ -8,7 +8,6 @@ the batches an uninterrupted one would; the only "data position" is the step.
 from __future__ import annotations
 
 import logging
-import zlib
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from omnipq.data.preprocess import (
 )
 from omnipq.data.scan import Scan
 from omnipq.data.store import read_folder
+from omnipq.seeds import derived_seed, scan_key
 from omnipq.training.records import StepInputs
 
 T = TypeVar("T")
@@ -77,11 +77,6 @@ def default_unlabelled(labelled: Sequence[T], rest: Sequence[T]) -> list[T]:
 def strip_walls(scan: Scan) -> Scan:
     """The scan as an unlabelled one: its walls (if the file had any) are never seen."""
     return scan if scan.walls is None else scan.with_(walls=None)
-
-
-def scan_key(scan_id: str) -> int:
-    """A stable integer per scan id (seeds that do not depend on the run)."""
-    return zlib.crc32(scan_id.encode())
 
 
 def presample_indices(scan_id: str, total: int, num_points: int) -> np.ndarray:
@@ -210,11 +205,6 @@ def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
         bad += report.errors
         val_scans = validation_scans(report.scans, data)
     return LocalData(tuple(labelled), tuple(unlabelled), tuple(val_scans), tuple(bad))
-
-
-def derived_seed(*keys: int) -> int:
-    """A 32-bit seed from integer keys (independent streams per key tuple)."""
-    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
 
 
 _LABELLED, _UNLABELLED = 1, 2
