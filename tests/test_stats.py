@@ -1,0 +1,118 @@
+"""The exact permutation tests of omnipq.experiments.stats against scipy's and closed forms."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats as scipy_stats
+
+from omnipq.experiments.stats import permutation_test
+
+
+def mean_difference(x, y, axis=-1):
+    return np.mean(x, axis=axis) - np.mean(y, axis=axis)
+
+
+def scipy_p(treated, control, permutation_type):
+    return scipy_stats.permutation_test(
+        (np.asarray(treated), np.asarray(control)),
+        mean_difference,
+        permutation_type=permutation_type,
+        alternative="greater",
+        n_resamples=np.inf,
+        vectorized=True,
+    ).pvalue
+
+
+RNG = np.random.default_rng(7)
+# Shapes of the grids: 4 method runs against 8 control runs; an equal split with a shift.
+CASES = [
+    (RNG.normal(27.0, 2.5, 4), RNG.normal(22.0, 3.5, 8)),
+    (RNG.normal(0.3, 1.0, 6), RNG.normal(0.0, 1.0, 6)),
+    (np.array([20.0, 20.0, 21.0]), np.array([20.0, 19.0, 21.0, 20.0])),  # ties
+]
+
+
+@pytest.mark.parametrize("treated, control", CASES)
+@pytest.mark.parametrize("margin", [0.0, 1.5])
+def test_unstratified_p_value_is_scipys_exact_independent_test(treated, control, margin):
+    ours = permutation_test(treated, control, margin=margin)
+    assert ours.num_relabellings == math.comb(len(treated) + len(control), len(treated))
+    assert ours.smallest_p == pytest.approx(1 / ours.num_relabellings)
+    assert ours.difference == pytest.approx(np.mean(treated) - np.mean(control))
+    expected = scipy_p(np.asarray(treated) - margin, control, "independent")
+    assert ours.p_value == pytest.approx(expected, abs=1e-12)
+
+
+def test_strata_of_one_pair_each_are_scipys_paired_sign_flip_test():
+    treated = RNG.normal(1.0, 2.0, 7)
+    control = RNG.normal(0.0, 2.0, 7)
+    seeds = list(range(7))
+    ours = permutation_test(treated, control, seeds, seeds)
+    assert ours.num_relabellings == 2**7
+    assert ours.p_value == pytest.approx(scipy_p(treated, control, "samples"), abs=1e-12)
+
+
+def test_a_method_above_every_control_of_each_seed_gets_the_smallest_p():
+    # 4 seeds, one method run and two control runs each: 3^4 relabellings, and the observed
+    # one is the only one as extreme when the method's run is the best of every seed.
+    # Across seeds the method is not above every control, so the unstratified test is not.
+    treated = [21.0, 26.0, 31.0, 36.0]
+    control = [20.0, 19.0, 25.0, 24.0, 30.0, 29.0, 35.0, 34.0]
+    t_seeds, c_seeds = [0, 1, 2, 3], [0, 0, 1, 1, 2, 2, 3, 3]
+    paired = permutation_test(treated, control, t_seeds, c_seeds)
+    assert paired.num_relabellings == 81
+    assert paired.p_value == pytest.approx(1 / 81)
+    assert permutation_test(treated, control).p_value > 0.2
+
+
+def test_lower_bound_is_where_the_shifted_test_stops_rejecting():
+    treated, control = CASES[0]
+    result = permutation_test(treated, control, level=0.95)
+    assert result.lower_bound < result.difference
+    assert permutation_test(treated, control, margin=result.lower_bound + 1e-6).p_value > 0.05
+    assert permutation_test(treated, control, margin=result.lower_bound - 1e-6).p_value <= 0.05
+
+
+def test_a_design_too_small_for_the_level_has_no_lower_bound():
+    # 2 against 2: 6 relabellings, so no p-value reaches 0.05.
+    result = permutation_test([10.0, 11.0], [0.0, 1.0])
+    assert result.p_value == pytest.approx(1 / 6)
+    assert result.lower_bound == float("-inf")
+
+
+def test_bad_designs_are_clear_errors():
+    with pytest.raises(ValueError, match="both sides"):
+        permutation_test([], [1.0])
+    with pytest.raises(ValueError, match="or of neither"):
+        permutation_test([1.0], [2.0], treated_strata=[0])
+    with pytest.raises(ValueError, match="one stratum per run"):
+        permutation_test([1.0], [2.0], [0, 1], [0])
+    with pytest.raises(ValueError, match="relabellings"):
+        permutation_test(np.arange(20.0), np.arange(20.0))
+
+
+def test_the_significance_table_counts_a_run_loaded_twice_once(monkeypatch, tmp_path):
+    """benchmarks/significance.py on real score files: a cell in two --load files is one
+    run, and its rows are permutation_test's on the protocol view and the mean of views."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import significance
+    from view_f1 import Scored, load_scores, save_scores
+
+    method = [Scored("g/semi-qmt-p0.1:teacher", s, (25.0 + s, 27.0 + s)) for s in range(4)]
+    control = [Scored("g/ablation-ema_control-p0.1:teacher", s, (20.0 - s, 21.0)) for s in range(4)]
+    save_scores(tmp_path / "a.json", method + control)
+    save_scores(tmp_path / "b.json", control[:2])
+    scored = load_scores(tmp_path / "a.json") + load_scores(tmp_path / "b.json")
+    assert len(significance.runs(scored, [control[0].key])) == 4
+    text = significance.table(scored, [method[0].key], [control[0].key], 0.95)
+    protocol = permutation_test([m.f1[0] for m in method], [c.f1[0] for c in control])
+    by_seed = permutation_test(
+        [m.f1[0] for m in method], [c.f1[0] for c in control], range(4), range(4)
+    )
+    row = text.splitlines()[4]
+    assert row.startswith(f"| `{method[0].key}` | 4 | {protocol.difference:+.1f} |")
+    assert f"| {protocol.p_value:.3f} |" in row and f"{by_seed.num_relabellings} |" in row
+    with pytest.raises(SystemExit, match="no scores for g/missing"):
+        significance.runs(scored, ["g/missing"])
