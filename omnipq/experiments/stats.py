@@ -70,7 +70,8 @@ def _treated_sums(
     return sums, float(values[treated].sum())
 
 
-def _count(values: np.ndarray, treated: np.ndarray, strata: np.ndarray) -> int:
+def _count(treated: np.ndarray, strata: np.ndarray) -> int:
+    """The number of relabellings: the product over strata of C(n, k)."""
     count = 1
     for label in np.unique(strata):
         inside = strata == label
@@ -121,7 +122,7 @@ def permutation_test(
         index = {label: i for i, label in enumerate(dict.fromkeys(labels))}
         strata = np.array([index[label] for label in labels], dtype=np.int64)
     is_treated = np.concatenate([np.ones(t.size, bool), np.zeros(c.size, bool)])
-    count = _count(np.zeros(t.size + c.size), is_treated, strata)
+    count = _count(is_treated, strata)
     if count > MAX_RELABELLINGS:
         raise ValueError(f"{count} relabellings is more than the {MAX_RELABELLINGS} enumerated")
 
