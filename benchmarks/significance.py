@@ -1,38 +1,160 @@
 """Is a method's gain in F1 more than the spread of the trainings? Exact permutation tests.
 
-Reads the per-view scores ``benchmarks/view_f1.py --save`` wrote (one record per set of
-weights, cell and seed) and tests each method's runs against a family of control runs: the
-trainings without an unlabelled term, e.g. the EMA control and its reruns with other dropout
-masks (``joint10_2000_zero``). Two designs, both exact (``omnipq.experiments.stats``):
+Each comparison tests one method's runs (one per seed) against a family of control runs:
+trainings with no unlabelled term, e.g. the EMA control and its reruns with other dropout
+masks (``joint10_2000_zero``) or another stream (``ema_control_restream``). Two designs,
+both exact (``omnipq.experiments.stats``):
 
-- **unpaired**: every run exchangeable with every other; what a reader who treats each
-  training as one draw of its method should conclude;
+- **unpaired**: every run exchangeable with every other; right where a seed fixes little
+  (the joint grids, trained from a random initialisation: a rerun of one seed with other
+  dropout masks moves F1 by as much as another seed does);
 - **by seed**: relabellings only among the runs of one seed, which share their initial
-  weights and labelled batches.
+  weights and labelled batches; the design for the grids that continue a per-seed
+  pretraining, whose seeds differ by up to 12 points before any method acts.
 
-Each is given for the protocol's view (FPS seed 0) and for the mean of the views. The
-columns: the mean difference in F1 points, the one-sided p-value of "no gain", and the 95 %
-lower confidence bound of the gain (the test inverted: a claim "+5 points" is shown at 95 %
-where the bound is at least 5).
+Each row gives the mean difference in F1 points, the one-sided p-value of "no gain" and the
+95 % lower confidence bound of the gain (the test inverted: "beats the baseline by 5
+points" is shown at 95 % where the bound is at least 5), and the design's smallest p-value:
+with three seeds and one control run each, no p-value below 0.125 exists.
+
+Scores (``--load``) come from the files ``benchmarks/view_f1.py --save`` wrote (keys as
+there, e.g. ``joint10_2000/semi-qmt-p0.1:teacher``; each run on several FPS views, so the
+mean of the views is tested too) or from a grid's ``semi.json`` (the protocol's view only;
+keys ``<grid folder>/<row>/<method>``, the row a fraction or ``omni``, with ``:student``
+for a teacher method's student).
 
     .venv/bin/python benchmarks/significance.py \
-        --load benchmarks/results/joint10_2000/view_f1_alone.json \
-        --control joint10_2000/ablation-ema_control-p0.1:teacher \
-        --control joint10_2000_zero/semi-qmt-p0.1:teacher \
-        --method joint10_2000/semi-qmt_gmf-p0.1:teacher --method joint10_2000/semi-qmt-p0.1:teacher
+        --load benchmarks/results/long10_1000_cand1024/semi.json \
+        --control long10_1000_cand1024/0.1/ema_control \
+        --control long10_1000_cand1024/0.1/ema_control_restream \
+        --method long10_1000_cand1024/0.1/qmt_gmf
+
+``--report`` runs every comparison behind ``results/significance.md`` (``REPORT``) and
+writes that file:
+
+    .venv/bin/python benchmarks/significance.py --report benchmarks/results/significance.md
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import json
+import os
+import platform
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from view_f1 import Scored, load_scores
 
 from omnipq.experiments.stats import Comparison, permutation_test
 
-SCORES = {"protocol view": lambda f1: f1[0], "mean of the views": lambda f1: float(np.mean(f1))}
+RESULTS = Path(__file__).resolve().parent / "results"
+VIEWS = {"protocol view": lambda f1: f1[0], "mean of views": lambda f1: float(np.mean(f1))}
+
+
+class Plan(NamedTuple):
+    """The comparisons of one grid against one control family."""
+
+    title: str
+    sources: tuple[str, ...]  # under results/: view_f1 score files or grids' semi.json
+    controls: tuple[str, ...]
+    methods: tuple[str, ...]
+
+
+class Row(NamedTuple):
+    method: str
+    view: str
+    num_runs: int
+    num_controls: int
+    unpaired: Comparison
+    by_seed: Comparison
+
+
+def _ema_family(grid: str, row: str, weights: str) -> tuple[str, ...]:
+    """A pretrained grid's trainings without an unlabelled term: the EMA control and its
+    restream, scored with ``weights`` ("" the teacher, ":student" the baseline)."""
+    return (f"{grid}/{row}/ema_control{weights}", f"{grid}/{row}/ema_control_restream{weights}")
+
+
+JOINT = "joint10_2000/view_f1_alone.json"
+JOINT_METHODS = tuple(f"joint10_2000/semi-{m}-p0.1:teacher" for m in ("qmt_gmf", "qmt", "gmf"))
+OMNI_JOINT = "omni_joint_2000/view_f1.json"
+REPORT = [
+    Plan(
+        "joint10_2000 against the supervised baseline: the students of the EMA control and "
+        "of its rerun at QMT weight 0",
+        (JOINT,),
+        (
+            "joint10_2000/ablation-ema_control-p0.1:student",
+            "joint10_2000_zero/semi-qmt-p0.1:student",
+        ),
+        JOINT_METHODS,
+    ),
+    Plan(
+        "joint10_2000 against the EMA control: the teachers of the same two trainings",
+        (JOINT,),
+        (
+            "joint10_2000/ablation-ema_control-p0.1:teacher",
+            "joint10_2000_zero/semi-qmt-p0.1:teacher",
+        ),
+        JOINT_METHODS,
+    ),
+    *(
+        Plan(
+            f"{grid} (1000 steps after the pretraining) against {name}",
+            (f"{grid}/semi.json",),
+            _ema_family(grid, "0.1", weights),
+            (f"{grid}/0.1/qmt_gmf",),
+        )
+        for grid in ("long10_1000_eq10", "long10_1000_cand1024", "long10_1000_strong")
+        for name, weights in (
+            ("the baseline (the students of the EMA control and its restream)", ":student"),
+            ("the EMA control and its restream", ""),
+        )
+    ),
+    Plan(
+        "omni_joint_2000 against labelled-only training (the EMA control's students)",
+        (OMNI_JOINT,),
+        ("omni_joint_2000/omni-supervised_ema-p1:student",),
+        ("omni_joint_2000/omni-qmt_gmf-p1:teacher",),
+    ),
+    *(
+        Plan(
+            f"{grid} (1000 steps after the pretraining) against labelled-only training",
+            (f"{grid}/semi.json",),
+            (f"{grid}/omni/supervised_ema:student",),
+            (f"{grid}/omni/qmt_gmf",),
+        )
+        for grid in ("omni_1000_cand1024", "omni_1000_grow_best", "omni_1000_strong")
+    ),
+]
+
+
+def grid_scores(path: Path) -> list[Scored]:
+    """A grid's ``semi.json`` as one-view records in %: its ``by_seed`` rows (the grid's
+    number, a teacher method's teacher) and its students' (``:student``)."""
+    table = json.loads(path.read_text())
+    grid = path.parent.name
+    out = []
+    for part, suffix in ((table, ""), (table.get("student", {}), ":student")):
+        rows = dict(part.get("by_seed", {}))
+        if part.get("omni_by_seed"):
+            rows["omni"] = part["omni_by_seed"]
+        for row, methods in rows.items():
+            for method, per_seed in methods.items():
+                key = f"{grid}/{row}/{method}{suffix}"
+                out += [Scored(key, int(seed), (100 * f1,)) for seed, f1 in per_seed.items()]
+    return out
+
+
+def read_sources(paths: list[Path]) -> list[Scored]:
+    """Scores from view_f1 files and grids' semi.json (told apart by the file name)."""
+    scored = []
+    for path in paths:
+        scored += grid_scores(path) if path.name == "semi.json" else load_scores(path)
+    return scored
 
 
 def runs(scored: list[Scored], keys: list[str]) -> list[Scored]:
@@ -47,37 +169,77 @@ def runs(scored: list[Scored], keys: list[str]) -> list[Scored]:
     return [out[k] for k in sorted(out)]
 
 
-def cell(result: Comparison) -> str:
-    bound = "none" if result.lower_bound == float("-inf") else f"{result.lower_bound:+.1f}"
-    return f"{result.difference:+.1f} | {result.p_value:.3f} | {bound}"
-
-
-def table(scored: list[Scored], methods: list[str], controls: list[str], level: float) -> str:
+def compare(
+    scored: list[Scored], methods: list[str], controls: list[str], level: float
+) -> list[Row]:
+    """Every method against the pooled control runs, on the protocol's view and, where
+    every run has several, on the mean of the views."""
     control_runs = runs(scored, controls)
-    lines = []
-    for name, score in SCORES.items():
-        lines += [
-            f"On the {name}, {len(control_runs)} control runs; gain = mean difference in F1 "
-            f"points, bound = its {100 * level:g} % lower confidence bound.",
-            "",
-            "| method | runs | unpaired: gain | p | bound | by seed: gain | p | bound "
-            "| relabellings (unpaired / by seed) |",
-            "|---|---|---|---|---|---|---|---|---|",
-        ]
-        for method in methods:
-            treated = runs(scored, [method])
+    views = min(len(s.f1) for s in runs(scored, controls + methods))
+    rows = []
+    for method in methods:
+        treated = runs(scored, [method])
+        for view, score in list(VIEWS.items())[: 1 if views == 1 else None]:
             t = [score(s.f1) for s in treated]
             c = [score(s.f1) for s in control_runs]
-            unpaired = permutation_test(t, c, level=level)
-            by_seed = permutation_test(
-                t, c, [s.seed for s in treated], [s.seed for s in control_runs], level=level
+            t_seeds, c_seeds = [s.seed for s in treated], [s.seed for s in control_runs]
+            rows.append(
+                Row(
+                    method,
+                    view,
+                    len(t),
+                    len(c),
+                    permutation_test(t, c, level=level),
+                    permutation_test(t, c, t_seeds, c_seeds, level=level),
+                )
             )
-            lines.append(
-                f"| `{method}` | {len(treated)} | {cell(unpaired)} | {cell(by_seed)} | "
-                f"{unpaired.num_relabellings} / {by_seed.num_relabellings} |"
-            )
-        lines.append("")
+    return rows
+
+
+def _design(result: Comparison) -> str:
+    bound = "none" if result.lower_bound == float("-inf") else f"{result.lower_bound:+.1f}"
+    return f"{result.p_value:.3f} | {bound} | {result.smallest_p:.3f}"
+
+
+def markdown(rows: list[Row], level: float) -> str:
+    lines = [
+        f"| method | scored on | runs / controls | gain | unpaired: p | {100 * level:g} % bound "
+        f"| smallest p | by seed: p | {100 * level:g} % bound | smallest p |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| `{r.method}` | {r.view} | {r.num_runs} / {r.num_controls} | "
+            f"{r.unpaired.difference:+.1f} | {_design(r.unpaired)} | {_design(r.by_seed)} |"
+        )
     return "\n".join(lines)
+
+
+def report(path: Path, level: float) -> None:
+    sections = []
+    for plan in REPORT:
+        scored = read_sources([RESULTS / s for s in plan.sources])
+        rows = compare(scored, list(plan.methods), list(plan.controls), level)
+        controls = ", ".join(f"`{c}`" for c in plan.controls)
+        sources = ", ".join(f"`{s}`" for s in plan.sources)
+        sections += [f"**{plan.title}.** Controls {controls}; scores from {sources}.", ""]
+        sections += [markdown(rows, level), ""]
+    header = [
+        "Exact permutation tests of each method's runs against the runs without an unlabelled",
+        "term (`benchmarks/significance.py`, `omnipq/experiments/stats.py`; what each design",
+        "assumes is in the script's docstring). Gain: mean difference in F1 points; p: one-sided,",
+        'of "no gain"; bound: the lower confidence bound of the gain; smallest p: the smallest',
+        "p-value the design has at all. With this many tests, some p-values below 0.05 are",
+        "expected by chance alone, even if no method did anything; read the bounds.",
+        "",
+        "    .venv/bin/python benchmarks/significance.py --report "
+        "benchmarks/results/significance.md",
+        "",
+        f"{datetime.date.today().isoformat()}, {platform.platform()}, {os.cpu_count()} CPUs "
+        "(counting only; no training).",
+        "",
+    ]
+    path.write_text("\n".join(header + sections))
 
 
 def main() -> None:
@@ -86,27 +248,21 @@ def main() -> None:
         "--load",
         type=Path,
         action="append",
-        required=True,
-        help="scores written by view_f1.py --save (repeatable)",
+        default=[],
+        help="a view_f1.py --save file or a grid's semi.json (repeatable)",
     )
-    parser.add_argument(
-        "--control",
-        action="append",
-        required=True,
-        help="a key whose runs are control runs (repeatable)",
-    )
-    parser.add_argument(
-        "--method",
-        action="append",
-        required=True,
-        help="a key whose runs are tested against the controls (repeatable)",
-    )
+    parser.add_argument("--control", action="append", help="a control runs' key (repeatable)")
+    parser.add_argument("--method", action="append", help="a tested method's key (repeatable)")
     parser.add_argument("--level", type=float, default=0.95, help="of the lower bound")
+    parser.add_argument("--report", type=Path, help="run REPORT and write it here")
     args = parser.parse_args()
-    scored = [s for path in args.load for s in load_scores(path)]
-    print("Controls: " + ", ".join(f"`{c}`" for c in args.control))
-    print()
-    print(table(scored, args.method, args.control, args.level))
+    if args.report:
+        report(args.report, args.level)
+        return
+    if not (args.load and args.control and args.method):
+        parser.error("give --load, --control and --method, or --report")
+    rows = compare(read_sources(args.load), args.method, args.control, args.level)
+    print(markdown(rows, args.level))
 
 
 if __name__ == "__main__":

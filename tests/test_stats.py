@@ -1,5 +1,6 @@
 """The exact permutation tests of omnipq.experiments.stats against scipy's and closed forms."""
 
+import json
 import math
 from pathlib import Path
 
@@ -93,26 +94,48 @@ def test_bad_designs_are_clear_errors():
         permutation_test(np.arange(20.0), np.arange(20.0))
 
 
-def test_the_significance_table_counts_a_run_loaded_twice_once(monkeypatch, tmp_path):
+def test_the_significance_rows_count_a_run_loaded_twice_once(monkeypatch, tmp_path):
     """benchmarks/significance.py on real score files: a cell in two --load files is one
     run, and its rows are permutation_test's on the protocol view and the mean of views."""
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import significance
-    from view_f1 import Scored, load_scores, save_scores
+    from view_f1 import Scored, save_scores
 
     method = [Scored("g/semi-qmt-p0.1:teacher", s, (25.0 + s, 27.0 + s)) for s in range(4)]
     control = [Scored("g/ablation-ema_control-p0.1:teacher", s, (20.0 - s, 21.0)) for s in range(4)]
     save_scores(tmp_path / "a.json", method + control)
     save_scores(tmp_path / "b.json", control[:2])
-    scored = load_scores(tmp_path / "a.json") + load_scores(tmp_path / "b.json")
-    assert len(significance.runs(scored, [control[0].key])) == 4
-    text = significance.table(scored, [method[0].key], [control[0].key], 0.95)
-    protocol = permutation_test([m.f1[0] for m in method], [c.f1[0] for c in control])
-    by_seed = permutation_test(
-        [m.f1[0] for m in method], [c.f1[0] for c in control], range(4), range(4)
-    )
-    row = text.splitlines()[4]
-    assert row.startswith(f"| `{method[0].key}` | 4 | {protocol.difference:+.1f} |")
-    assert f"| {protocol.p_value:.3f} |" in row and f"{by_seed.num_relabellings} |" in row
+    scored = significance.read_sources([tmp_path / "a.json", tmp_path / "b.json"])
+    rows = significance.compare(scored, [method[0].key], [control[0].key], 0.95)
+    assert [(r.view, r.num_runs, r.num_controls) for r in rows] == [
+        ("protocol view", 4, 4),
+        ("mean of views", 4, 4),
+    ]
+    for row, score in zip(rows, (lambda f1: f1[0], lambda f1: np.mean(f1)), strict=True):
+        t, c = [score(m.f1) for m in method], [score(x.f1) for x in control]
+        assert row.unpaired == permutation_test(t, c)
+        assert row.by_seed == permutation_test(t, c, range(4), range(4))
     with pytest.raises(SystemExit, match="no scores for g/missing"):
         significance.runs(scored, ["g/missing"])
+
+
+def test_a_grid_table_is_read_as_one_view_runs_in_percent(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import significance
+
+    folder = tmp_path / "grid_a"
+    folder.mkdir()
+    table = {
+        "by_seed": {"0.1": {"qmt_gmf": {"0": 0.30, "1": 0.25}}},
+        "omni_by_seed": {"supervised_ema": {"0": 0.07}},
+        "student": {"by_seed": {"0.1": {"qmt_gmf": {"1": 0.24}}}, "omni_by_seed": {}},
+    }
+    (folder / "semi.json").write_text(json.dumps(table))
+    scored = sorted(significance.read_sources([folder / "semi.json"]))
+    assert [(s.key, s.seed) for s in scored] == [
+        ("grid_a/0.1/qmt_gmf", 0),
+        ("grid_a/0.1/qmt_gmf", 1),
+        ("grid_a/0.1/qmt_gmf:student", 1),
+        ("grid_a/omni/supervised_ema", 0),
+    ]
+    assert [s.f1 for s in scored] == [(30.0,), (25.0,), (24.0,), (pytest.approx(7.0),)]
