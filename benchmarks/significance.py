@@ -48,7 +48,7 @@ from typing import NamedTuple
 import numpy as np
 from view_f1 import Scored, load_scores
 
-from omnipq.experiments.stats import Comparison, permutation_test
+from omnipq.experiments.stats import Comparison, permutation_test, runs_needed
 
 RESULTS = Path(__file__).resolve().parent / "results"
 VIEWS = {"protocol view": lambda f1: f1[0], "mean of views": lambda f1: float(np.mean(f1))}
@@ -61,6 +61,7 @@ class Plan(NamedTuple):
     sources: tuple[str, ...]  # under results/: view_f1 score files or grids' semi.json
     controls: tuple[str, ...]
     methods: tuple[str, ...]
+    plan_runs: bool = False  # also say how many runs would show each gain (runs_needed)
 
 
 class Row(NamedTuple):
@@ -91,6 +92,7 @@ REPORT = [
             "joint10_2000_zero/semi-qmt-p0.1:student",
         ),
         JOINT_METHODS,
+        plan_runs=True,
     ),
     Plan(
         "joint10_2000 against the EMA control: the teachers of the same two trainings",
@@ -119,6 +121,7 @@ REPORT = [
         (OMNI_JOINT,),
         ("omni_joint_2000/omni-supervised_ema-p1:student",),
         ("omni_joint_2000/omni-qmt_gmf-p1:teacher",),
+        plan_runs=True,
     ),
     *(
         Plan(
@@ -215,6 +218,29 @@ def markdown(rows: list[Row], level: float) -> str:
     return "\n".join(lines)
 
 
+def planning(scored: list[Scored], methods: list[str], controls: list[str]) -> str:
+    """How many runs per arm an unpaired test would need to show each observed gain on the
+    protocol view (80 % power, one-sided 0.05), at the runs' pooled spread."""
+    control = [s.f1[0] for s in runs(scored, controls)]
+    lines = [
+        "| method | gain | pooled s.d. | runs per arm to show a gain this size |",
+        "|---|---|---|---|",
+    ]
+    for method in methods:
+        treated = [s.f1[0] for s in runs(scored, [method])]
+        sd = pooled_sd(treated, control)
+        gain = float(np.mean(treated) - np.mean(control))
+        needed = str(runs_needed(gain, sd)) if gain > 0 else "none: no gain to show"
+        lines.append(f"| `{method}` | {gain:+.1f} | {sd:.1f} | {needed} |")
+    return "\n".join(lines)
+
+
+def pooled_sd(a: list[float], b: list[float]) -> float:
+    """The two samples' pooled standard deviation (each about its own mean)."""
+    squares = np.var(a, ddof=1) * (len(a) - 1) + np.var(b, ddof=1) * (len(b) - 1)
+    return float(np.sqrt(squares / (len(a) + len(b) - 2)))
+
+
 def report(path: Path, level: float) -> None:
     sections = []
     for plan in REPORT:
@@ -224,6 +250,16 @@ def report(path: Path, level: float) -> None:
         sources = ", ".join(f"`{s}`" for s in plan.sources)
         sections += [f"**{plan.title}.** Controls {controls}; scores from {sources}.", ""]
         sections += [markdown(rows, level), ""]
+        if plan.plan_runs:
+            sections += [
+                "Runs per arm an unpaired test needs to show a gain of the size seen here, "
+                "80 % of the time (one-sided 0.05; `runs_needed`, the normal approximation, "
+                "at the pooled spread of these runs; optimistic, as a gain measured on a few "
+                "runs tends to be an overestimate):",
+                "",
+                planning(scored, list(plan.methods), list(plan.controls)),
+                "",
+            ]
     header = [
         "Exact permutation tests of each method's runs against the runs without an unlabelled",
         "term (`benchmarks/significance.py`, `omnipq/experiments/stats.py`; what each design",

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats as scipy_stats
 
-from omnipq.experiments.stats import permutation_test
+from omnipq.experiments.stats import permutation_test, runs_needed
 
 
 def mean_difference(x, y, axis=-1):
@@ -139,3 +139,29 @@ def test_a_grid_table_is_read_as_one_view_runs_in_percent(monkeypatch, tmp_path)
         ("grid_a/omni/supervised_ema", 0),
     ]
     assert [s.f1 for s in scored] == [(30.0,), (25.0,), (24.0,), (pytest.approx(7.0),)]
+
+
+def test_runs_needed_is_the_normal_closed_form_and_the_exact_test_has_that_power():
+    # 2 (1.6449 + 0.8416)^2 = 12.37 runs per arm for a gain of one s.d.
+    assert runs_needed(1.0, 1.0) == 13
+    assert runs_needed(2.0, 1.0) == 4  # a quarter, rounded up
+    n = runs_needed(1.5, 1.0)
+    assert n == 6
+    rng = np.random.default_rng(3)
+    draws = 200
+    found = sum(
+        permutation_test(rng.normal(1.5, 1.0, n), rng.normal(0.0, 1.0, n)).p_value <= 0.05
+        for _ in range(draws)
+    )
+    # The simulated power of the exact test, 200 draws: 0.8 within about 2.5 standard errors.
+    assert 0.7 <= found / draws <= 0.9
+    with pytest.raises(ValueError, match="positive gain"):
+        runs_needed(-1.0, 1.0)
+
+
+def test_pooled_sd_measures_each_sample_about_its_own_mean(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import significance
+
+    a = [20.0, 23.5, 19.0, 26.0]
+    assert significance.pooled_sd(a, [x + 10.0 for x in a]) == pytest.approx(np.std(a, ddof=1))

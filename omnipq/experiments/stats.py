@@ -22,6 +22,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from functools import reduce
+from statistics import NormalDist
 from typing import NamedTuple
 
 import numpy as np
@@ -65,7 +66,8 @@ def _treated_sums(
         members = values[strata == label]
         k = int(treated[strata == label].sum())
         picks = itertools.combinations(range(len(members)), k)
-        per_stratum.append(np.array([members[list(p)].sum() for p in picks], dtype=np.float64))
+        index = np.fromiter(itertools.chain.from_iterable(picks), dtype=np.int64)
+        per_stratum.append(members[index.reshape(-1, k)].sum(axis=1) if k else np.zeros(1))
     sums = reduce(lambda a, b: (a[:, None] + b[None, :]).ravel(), per_stratum)
     return sums, float(values[treated].sum())
 
@@ -160,3 +162,18 @@ def _lower_bound(p_at, t: np.ndarray, c: np.ndarray, alpha: float, smallest: flo
         else:
             low = middle
     return high
+
+
+def runs_needed(gain: float, sd: float, alpha: float = 0.05, power: float = 0.8) -> int:
+    """Runs per arm for a one-sided test at ``alpha`` to find a true ``gain`` with
+    probability ``power``, when the runs of both arms spread with standard deviation ``sd``.
+
+    The normal approximation n = 2 (z_(1 - alpha) + z_power)^2 (sd / gain)^2, rounded up;
+    an exact permutation test of that many runs has about that power (tests/test_stats.py
+    simulates one). Planning only: a gain measured on four runs is itself uncertain, and
+    the runs it took to notice a gain overstate it more often than not.
+    """
+    if gain <= 0 or sd <= 0:
+        raise ValueError(f"runs_needed needs a positive gain and spread (gain {gain}, sd {sd})")
+    z = NormalDist().inv_cdf
+    return math.ceil(2 * ((z(1 - alpha) + z(power)) * sd / gain) ** 2)
