@@ -14,8 +14,9 @@ both exact (``omnipq.experiments.stats``):
 
 Each row gives the mean difference in F1 points, the one-sided p-value of "no gain" and the
 95 % lower confidence bound of the gain (the test inverted: "beats the baseline by 5
-points" is shown at 95 % where the bound is at least 5), and the design's smallest p-value:
-with three seeds and one control run each, no p-value below 0.125 exists.
+points" is shown at 95 % where the bound is above 5), and the design's smallest p-value:
+with three seeds and one control run each, no p-value below 0.125 exists. The by-seed
+design counts only the seeds with runs in both arms (its "seeds" column).
 
 Scores (``--load``) come from the files ``benchmarks/view_f1.py --save`` wrote (keys as
 there, e.g. ``joint10_2000/semi-qmt-p0.1:teacher``; each run on several FPS views, so the
@@ -71,6 +72,7 @@ class Row(NamedTuple):
     num_controls: int
     unpaired: Comparison
     by_seed: Comparison
+    paired_seeds: int  # the seeds with runs in both arms, all the by-seed test can use
 
 
 def _ema_family(grid: str, row: str, weights: str) -> tuple[str, ...]:
@@ -162,10 +164,13 @@ def read_sources(paths: list[Path]) -> list[Scored]:
 
 def runs(scored: list[Scored], keys: list[str]) -> list[Scored]:
     """The records of ``keys``, one per (key, seed); a key with no record is an error."""
-    out = {}
+    out: dict[tuple[str, int], Scored] = {}
     for s in scored:
-        if s.key in keys:
-            out[(s.key, s.seed)] = s  # the same cell loaded from two files is one run
+        if s.key not in keys:
+            continue
+        earlier = out.setdefault((s.key, s.seed), s)  # one cell in two files is one run
+        if earlier.f1 != s.f1:
+            raise SystemExit(f"{s.key} seed {s.seed}: two files give it different scores")
     missing = [k for k in keys if not any(key == k for key, _ in out)]
     if missing:
         raise SystemExit(f"no scores for {', '.join(missing)} in the loaded files")
@@ -178,11 +183,15 @@ def compare(
     """Every method against the pooled control runs, on the protocol's view and, where
     every run has several, on the mean of the views."""
     control_runs = runs(scored, controls)
-    views = min(len(s.f1) for s in runs(scored, controls + methods))
+    # The mean of the views only where every run has the same views: else the means
+    # would average different samples of the rooms.
+    views = {len(s.f1) for s in runs(scored, controls + methods)}
+    tested = VIEWS if len(views) == 1 and views != {1} else dict(list(VIEWS.items())[:1])
     rows = []
     for method in methods:
         treated = runs(scored, [method])
-        for view, score in list(VIEWS.items())[: 1 if views == 1 else None]:
+        paired = len({s.seed for s in treated} & {s.seed for s in control_runs})
+        for view, score in tested.items():
             t = [score(s.f1) for s in treated]
             c = [score(s.f1) for s in control_runs]
             t_seeds, c_seeds = [s.seed for s in treated], [s.seed for s in control_runs]
@@ -194,6 +203,7 @@ def compare(
                     len(c),
                     permutation_test(t, c, level=level),
                     permutation_test(t, c, t_seeds, c_seeds, level=level),
+                    paired,
                 )
             )
     return rows
@@ -207,13 +217,14 @@ def _design(result: Comparison) -> str:
 def markdown(rows: list[Row], level: float) -> str:
     lines = [
         f"| method | scored on | runs / controls | gain | unpaired: p | {100 * level:g} % bound "
-        f"| smallest p | by seed: p | {100 * level:g} % bound | smallest p |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| smallest p | by seed: seeds | p | {100 * level:g} % bound | smallest p |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| `{r.method}` | {r.view} | {r.num_runs} / {r.num_controls} | "
-            f"{r.unpaired.difference:+.1f} | {_design(r.unpaired)} | {_design(r.by_seed)} |"
+            f"{r.unpaired.difference:+.1f} | {_design(r.unpaired)} | {r.paired_seeds} | "
+            f"{_design(r.by_seed)} |"
         )
     return "\n".join(lines)
 
@@ -230,7 +241,10 @@ def planning(scored: list[Scored], methods: list[str], controls: list[str]) -> s
         treated = [s.f1[0] for s in runs(scored, [method])]
         sd = pooled_sd(treated, control)
         gain = float(np.mean(treated) - np.mean(control))
-        needed = str(runs_needed(gain, sd)) if gain > 0 else "none: no gain to show"
+        if not (gain > 0 and sd > 0):  # one run per arm has no spread (NaN), equal runs 0
+            needed = "none: no gain to show" if gain <= 0 else "unknown: no spread measured"
+        else:
+            needed = str(runs_needed(gain, sd))
         lines.append(f"| `{method}` | {gain:+.1f} | {sd:.1f} | {needed} |")
     return "\n".join(lines)
 
@@ -265,8 +279,9 @@ def report(path: Path, level: float) -> None:
         "term (`benchmarks/significance.py`, `omnipq/experiments/stats.py`; what each design",
         "assumes is in the script's docstring). Gain: mean difference in F1 points; p: one-sided,",
         'of "no gain"; bound: the lower confidence bound of the gain; smallest p: the smallest',
-        "p-value the design has at all. With this many tests, some p-values below 0.05 are",
-        "expected by chance alone, even if no method did anything; read the bounds.",
+        "p-value the design has at all. None is adjusted for the number of tests: with this",
+        "many, some p-values below 0.05 are expected by chance alone, even if no method did",
+        "anything.",
         "",
         "    .venv/bin/python benchmarks/significance.py --report "
         "benchmarks/results/significance.md",

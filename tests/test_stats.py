@@ -1,5 +1,6 @@
 """The exact permutation tests of omnipq.experiments.stats against scipy's and closed forms."""
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -68,6 +69,55 @@ def test_a_method_above_every_control_of_each_seed_gets_the_smallest_p():
     assert permutation_test(treated, control).p_value > 0.2
 
 
+def brute_force_p(treated, control, t_strata, c_strata):
+    """Every relabelling within strata, listed one by one, scored by the mean difference."""
+    values = np.concatenate([treated, control])
+    strata = np.array(list(t_strata) + list(c_strata))
+    k = {s: list(t_strata).count(s) for s in set(strata)}
+    choices = [
+        itertools.combinations(np.flatnonzero(strata == s), k[s]) for s in sorted(set(strata))
+    ]
+    observed = np.mean(treated) - np.mean(control)
+    stats = []
+    for pick in itertools.product(*choices):
+        mask = np.zeros(len(values), bool)
+        mask[[i for group in pick for i in group]] = True
+        stats.append(values[mask].mean() - values[~mask].mean())
+    return np.mean(np.array(stats) >= observed - 1e-9)
+
+
+def test_strata_of_unequal_sizes_and_one_arm_only_match_the_listed_relabellings():
+    # Seed 0: 1 treated, 3 controls; seed 1: 2 treated, 1 control; seed 2 treated only,
+    # seed 3 controls only (they add nothing but must not break the count).
+    treated = [24.0, 27.5, 22.0, 30.0]
+    control = [20.0, 25.0, 21.5, 26.0, 19.0, 23.0]
+    t_strata, c_strata = [0, 1, 1, 2], [0, 0, 0, 1, 3, 3]
+    ours = permutation_test(treated, control, t_strata, c_strata)
+    assert ours.num_relabellings == 4 * 3 * 1 * 1
+    assert ours.p_value == pytest.approx(brute_force_p(treated, control, t_strata, c_strata))
+
+
+def test_the_stratified_lower_bound_is_where_its_shifted_test_stops_rejecting():
+    treated = [21.0, 26.0, 31.0, 36.0]
+    control = [20.0, 19.0, 25.0, 24.0, 30.0, 29.0, 35.0, 34.0]
+    seeds = ([0, 1, 2, 3], [0, 0, 1, 1, 2, 2, 3, 3])
+    bound = permutation_test(treated, control, *seeds).lower_bound
+    # Each method run is 1 point above its seed's best control: shifted by 1, the four
+    # swaps with that control tie with the observed labels, and 4 = floor(0.05 * 81) of
+    # them is what p > 0.05 takes.
+    assert bound == pytest.approx(1.0)
+    assert permutation_test(treated, control, *seeds, margin=bound + 1e-6).p_value > 0.05
+    assert permutation_test(treated, control, *seeds, margin=bound - 1e-6).p_value <= 0.05
+
+
+def test_a_p_value_equal_to_alpha_rejects():
+    # 2 against 3: 10 relabellings, smallest p 0.1; at level 0.9 (alpha 0.1 up to float
+    # rounding) the most extreme labels reject, so a bound exists: the gap between arms.
+    result = permutation_test([10.0, 11.0], [0.0, 1.0, 2.0], level=0.9)
+    assert result.p_value == pytest.approx(0.1)
+    assert result.lower_bound == pytest.approx(10.0 - 2.0)
+
+
 def test_lower_bound_is_where_the_shifted_test_stops_rejecting():
     treated, control = CASES[0]
     result = permutation_test(treated, control, level=0.95)
@@ -115,8 +165,14 @@ def test_the_significance_rows_count_a_run_loaded_twice_once(monkeypatch, tmp_pa
         t, c = [score(m.f1) for m in method], [score(x.f1) for x in control]
         assert row.unpaired == permutation_test(t, c)
         assert row.by_seed == permutation_test(t, c, range(4), range(4))
+    assert {r.paired_seeds for r in rows} == {4}
     with pytest.raises(SystemExit, match="no scores for g/missing"):
         significance.runs(scored, ["g/missing"])
+    save_scores(tmp_path / "c.json", [control[0]._replace(f1=(1.0, 2.0))])
+    with pytest.raises(SystemExit, match="seed 0: two files give it different scores"):
+        significance.runs(
+            scored + significance.read_sources([tmp_path / "c.json"]), [control[0].key]
+        )
 
 
 def test_a_grid_table_is_read_as_one_view_runs_in_percent(monkeypatch, tmp_path):

@@ -21,7 +21,6 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
-from functools import reduce
 from statistics import NormalDist
 from typing import NamedTuple
 
@@ -38,11 +37,15 @@ MAX_RELABELLINGS = 2_000_000
 class Comparison(NamedTuple):
     """One method's runs against the control runs.
 
-    difference: mean of the treated runs minus mean of the control runs.
-    p_value: one-sided, for "the treated runs are no better than the controls + margin".
+    difference: mean of the treated runs minus mean of the control runs, over all runs
+        (not per stratum; with strata it is the same number, only the test differs).
+    p_value: one-sided, of "the treated runs are no better than the controls + margin".
     smallest_p: 1 / num_relabellings, the smallest p-value this design can give.
+    num_relabellings: the relabellings the exact test counts over (product over strata of
+        C(runs, treated runs)).
     lower_bound: the one-sided confidence bound at ``level``: the smallest shift of the
-        treated runs the test does not reject (-inf where ``smallest_p`` > 1 - level).
+        treated runs the test does not reject (-inf where ``smallest_p`` > 1 - level:
+        the design rejects no shift at all).
     """
 
     difference: float
@@ -52,24 +55,35 @@ class Comparison(NamedTuple):
     lower_bound: float
 
 
-def _treated_sums(
-    values: np.ndarray, treated: np.ndarray, strata: np.ndarray
-) -> tuple[np.ndarray, float]:
-    """The treated runs' sum under every allowed relabelling, and the observed sum.
+class _Relabellings(NamedTuple):
+    """Every allowed relabelling r of the runs, flattened to (R,) arrays.
 
-    values: (N,) scores; treated: (N,) bool; strata: (N,) labels. Within a stratum of n runs
-    with k treated, each of the C(n, k) choices is a relabelling; strata combine as their
-    product, so the sums are the outer sums of the per-stratum sums, flattened.
+    sums: the values of the runs r labels treated, summed.
+    kept: how many of those runs are treated in the observed labels (j_r; the observed
+        labelling is the one with kept == T).
     """
-    per_stratum = []
+
+    sums: np.ndarray
+    kept: np.ndarray
+
+
+def _relabellings(values: np.ndarray, treated: np.ndarray, strata: np.ndarray) -> _Relabellings:
+    """values: (N,) scores; treated: (N,) bool; strata: (N,) labels. Within a stratum of n
+    runs with k treated, each of the C(n, k) choices is a relabelling; strata combine as
+    their product, so sums and counts are outer sums of the per-stratum ones, flattened."""
+    sums, kept = np.zeros(1), np.zeros(1, dtype=np.int64)
     for label in np.unique(strata):
-        members = values[strata == label]
-        k = int(treated[strata == label].sum())
+        inside = strata == label
+        members, was_treated = values[inside], treated[inside].astype(np.int64)
+        k = int(was_treated.sum())
+        if k == 0:  # one relabelling, the empty choice: it adds 0 to every sum and count
+            continue
         picks = itertools.combinations(range(len(members)), k)
-        index = np.fromiter(itertools.chain.from_iterable(picks), dtype=np.int64)
-        per_stratum.append(members[index.reshape(-1, k)].sum(axis=1) if k else np.zeros(1))
-    sums = reduce(lambda a, b: (a[:, None] + b[None, :]).ravel(), per_stratum)
-    return sums, float(values[treated].sum())
+        index = np.fromiter(itertools.chain.from_iterable(picks), dtype=np.int64).reshape(-1, k)
+        s, j = members[index].sum(axis=1), was_treated[index].sum(axis=1)
+        sums = (sums[:, None] + s[None, :]).ravel()
+        kept = (kept[:, None] + j[None, :]).ravel()
+    return _Relabellings(sums, kept)
 
 
 def _count(treated: np.ndarray, strata: np.ndarray) -> int:
@@ -79,14 +93,6 @@ def _count(treated: np.ndarray, strata: np.ndarray) -> int:
         inside = strata == label
         count *= math.comb(int(inside.sum()), int(treated[inside].sum()))
     return count
-
-
-def _p_value(values: np.ndarray, treated: np.ndarray, strata: np.ndarray) -> float:
-    # With the numbers of treated and control runs fixed, the mean difference is increasing
-    # in the treated sum, so the treated sum is an equivalent statistic.
-    sums, observed = _treated_sums(values, treated, strata)
-    scale = max(1.0, float(np.abs(values).sum()))
-    return float(np.mean(sums >= observed - TIE_TOLERANCE * scale))
 
 
 def permutation_test(
@@ -106,6 +112,9 @@ def permutation_test(
     margin: the gain tested for (the claim "beats the baseline by at least 5 F1 points" is
     margin 5): the treated runs are shifted down by it before the test.
     level: the confidence of ``lower_bound``.
+
+    With the numbers of treated and control runs and the sum of all runs fixed, the mean
+    difference rises with the treated runs' sum, so that sum is the statistic counted.
     """
     t = np.asarray(treated, dtype=np.float64)
     c = np.asarray(control, dtype=np.float64)
@@ -127,41 +136,39 @@ def permutation_test(
     count = _count(is_treated, strata)
     if count > MAX_RELABELLINGS:
         raise ValueError(f"{count} relabellings is more than the {MAX_RELABELLINGS} enumerated")
-
-    def p_at(shift: float) -> float:
-        return _p_value(np.concatenate([t - shift, c]), is_treated, strata)
-
-    smallest = 1.0 / count
+    values = np.concatenate([t, c])
+    r = _relabellings(values, is_treated, strata)
+    observed = float(t.sum())
+    # Shifting the treated runs down by d takes kept * d from relabelling r's sum and
+    # T * d from the observed sum: r reaches the observed statistic at shift d when
+    # sums - kept * d >= observed - T * d.
+    scale = max(1.0, float(np.abs(values).sum()))
+    reached = r.sums - r.kept * margin >= observed - t.size * margin - TIE_TOLERANCE * scale
     return Comparison(
         difference=float(t.mean() - c.mean()),
-        p_value=p_at(margin),
-        smallest_p=smallest,
+        p_value=float(np.mean(reached)),
+        smallest_p=1.0 / count,
         num_relabellings=count,
-        lower_bound=_lower_bound(p_at, t, c, 1.0 - level, smallest),
+        lower_bound=_lower_bound(r, observed, t.size, level),
     )
 
 
-def _lower_bound(p_at, t: np.ndarray, c: np.ndarray, alpha: float, smallest: float) -> float:
-    """The smallest shift d with p_at(d) > alpha, by bisection: the test inverted.
+def _lower_bound(r: _Relabellings, observed: float, num_treated: int, level: float) -> float:
+    """The smallest shift d the test does not reject at 1 - ``level``: the test inverted.
 
-    Shifted by less than min(t) - max(c), every treated run is above every control run and
-    the observed labels are the most extreme relabelling (p = smallest); shifted by more
-    than max(t) - min(c) they are the least (p = 1). In between the p-value never falls as
-    the shift d grows: a relabelling that keeps j of the T treated runs loses j * d of its
-    sum, the observed labels T * d, so every relabelling that reached the observed sum
-    still does.
+    A relabelling that keeps j < T of the treated runs reaches the observed statistic for
+    every shift d >= d_r = (observed - sums) / (T - j) and never below it (its margin
+    over the observed sum grows by (T - j) per unit of shift); the observed labels reach
+    it at every shift. So p(d) = (1 + #{r : d_r <= d}) / R, a step function of d that
+    rises at the sorted d_r, and p(d) > alpha from the K-th smallest d_r on, K = floor(alpha R).
     """
-    if smallest > alpha:
-        return float("-inf")
-    low = float(t.min() - c.max()) - 1.0  # rejected
-    high = float(t.max() - c.min()) + 1.0  # not rejected
-    for _ in range(60):
-        middle = 0.5 * (low + high)
-        if p_at(middle) > alpha:
-            high = middle
-        else:
-            low = middle
-    return high
+    alpha = round(1.0 - level, 12)  # 1 - 0.9 is 0.09999999999999998 in floats
+    need = math.floor(alpha * len(r.sums) + 1e-9)  # K: relabellings past the observed one
+    if need == 0:
+        return float("-inf")  # even the observed labels alone have p > alpha
+    others = r.kept < num_treated
+    thresholds = np.sort((observed - r.sums[others]) / (num_treated - r.kept[others]))
+    return float(thresholds[need - 1])
 
 
 def runs_needed(gain: float, sd: float, alpha: float = 0.05, power: float = 0.8) -> int:
