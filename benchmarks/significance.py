@@ -209,9 +209,15 @@ def compare(
     return rows
 
 
+def _p(value: float) -> str:
+    """Three decimals, or two significant digits below 0.001 (the smallest p of a design
+    with thousands of relabellings is not 0)."""
+    return f"{value:.3f}" if value >= 0.001 else f"{value:.1e}"
+
+
 def _design(result: Comparison) -> str:
     bound = "none" if result.lower_bound == float("-inf") else f"{result.lower_bound:+.1f}"
-    return f"{result.p_value:.3f} | {bound} | {result.smallest_p:.3f}"
+    return f"{_p(result.p_value)} | {bound} | {_p(result.smallest_p)}"
 
 
 def markdown(rows: list[Row], level: float) -> str:
