@@ -160,7 +160,7 @@ def _stream_into_worker(config, paths: list[str]) -> tuple[float, float]:
     from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
-    from omnipq.distributed.data import scan_dataset
+    from omnipq.distributed.data import ordered_ingest_options, scan_dataset
 
     # Four epochs in one streamed pass, as a training run streams them (pool_dataset):
     # the worker start-up and the first read are paid once, not per epoch. The first epoch
@@ -175,8 +175,11 @@ def _stream_into_worker(config, paths: list[str]) -> tuple[float, float]:
             train_loop_config={"batch_size": 1, "warmup_scans": len(paths)},
             scaling_config=ScalingConfig(num_workers=1, resources_per_worker={"CPU": 0.5}),
             run_config=RunConfig(storage_path=storage, name="bench-data"),
+            # As a training run ingests (build_trainer): the rank's own dataset, in order.
             datasets={"labelled": ds},
-            dataset_config=ray.train.DataConfig(datasets_to_split="all"),
+            dataset_config=ray.train.DataConfig(
+                datasets_to_split=[], execution_options=ordered_ingest_options()
+            ),
         )
         metrics = trainer.fit().metrics
     return (
@@ -227,8 +230,10 @@ def bench_data(config, paths: list[str], repeats: int) -> list[tuple[str, float,
 
 
 def bench_split(config, paths: list[str], repeats: int) -> list[tuple[str, float, float]]:
-    """Where the streaming loses: the same 4-epoch dataset read in the driver directly, and
-    through ``streaming_split(1, equal=True)`` (what Train's DataConfig does), steady state."""
+    """Where the streaming loses: the same 4-epoch dataset read in the driver directly, in
+    the order its tasks finish and in the order of its visits (``preserve_order``, what a
+    training run's ingest does), and through ``streaming_split(1, equal=True)`` (what
+    Train's DataConfig does to a split dataset), steady state."""
     from omnipq.distributed.data import ViewsCollate, scan_dataset
 
     def steady_rate(batches) -> float:
@@ -239,13 +244,16 @@ def bench_split(config, paths: list[str], repeats: int) -> list[tuple[str, float
                 start, first = time.perf_counter(), count
         return (count - first) / (time.perf_counter() - start)
 
-    def dataset():
+    def dataset(ordered: bool = False):
         k = config.model.num_points
-        return scan_dataset(paths, None, k, 0, False, False, config.ray, num_passes=4)
+        ds = scan_dataset(paths, None, k, 0, False, False, config.ray, num_passes=4)
+        ds.context.execution_options.preserve_order = ordered
+        return ds
 
-    direct, through = [], []
+    direct, ordered, through = [], [], []
     for _ in range(repeats):  # alternated and paired, as bench_data
         direct.append(steady_rate(dataset().iter_batches(batch_size=1)))
+        ordered.append(steady_rate(dataset(ordered=True).iter_batches(batch_size=1)))
         split = dataset().streaming_split(1, equal=True)[0]
         through.append(
             steady_rate(
@@ -256,7 +264,10 @@ def bench_split(config, paths: list[str], repeats: int) -> list[tuple[str, float
         )
     return paired_median_rows(
         ("Ray Data into the driver, iter_batches, steady state", direct),
-        [("Ray Data through streaming_split(1) into the driver, steady state", through)],
+        [
+            ("Ray Data into the driver, iter_batches in visit order, steady state", ordered),
+            ("Ray Data through streaming_split(1) into the driver, steady state", through),
+        ],
     )
 
 

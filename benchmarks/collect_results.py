@@ -123,7 +123,7 @@ SECTIONS = [
     ("ray_data", "Ray Data vs the local loop: the full pool (32 scans, 5 pairs)"),
     ("ray_reader_ab", "Ray Data: the visits reader against the former reader (A/B, same run)"),
     ("ray_train", "Ray Train scaling and the GMF pool: full mode (20 steps), quiet machine"),
-    ("ray_split", "Ray Data: direct read vs streaming_split (diagnostic)"),
+    ("ray_split", "Ray Data: direct read, in visit order, through streaming_split (diagnostic)"),
     ("ray_notes", "Ray service: what changed"),
     ("synth", "Synthetic generator speed and statistics"),
     ("fps", "Farthest point sampling (preprocessing)"),

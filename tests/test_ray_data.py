@@ -16,12 +16,15 @@ from omnipq.config import DataConfig, RayConfig  # noqa: E402
 from omnipq.data.scan import Scan  # noqa: E402
 from omnipq.data.store import write_scan  # noqa: E402
 from omnipq.distributed.data import (  # noqa: E402
+    RankSlots,
+    Visit,
     data_start,
     epoch_order,
     labelled_split,
     passes_for_run,
     prepare_block,
     prepare_row,
+    rank_visits,
     resolve_pools,
     scan_dataset,
 )
@@ -93,6 +96,19 @@ def test_data_start_is_the_scans_the_group_consumed():
     assert data_start(6, 8, 30, 28) == 48
     assert data_start(200, 8, 30, 28) == 1600 % 840  # past the capped passes: wraps
     assert data_start(5, 8, 0, 1) == 0
+
+
+def test_rank_visits_are_each_ranks_slots_of_every_step():
+    # 2 ranks x 3 scans a step over 20 visits: 3 whole steps (18 visits), 2 left over.
+    order = [Visit(f"s{i}", i // 10) for i in range(20)]
+    shares = [rank_visits(order, RankSlots(r, 2, 3)) for r in range(2)]
+    assert [len(s) for s in shares] == [9, 9]  # equal: the partial step is dropped
+    # Step s is rank 0's s-th batch then rank 1's: the group reads the order as it stands.
+    steps = [shares[r][3 * s : 3 * s + 3] for s in range(3) for r in range(2)]
+    assert [v for batch in steps for v in batch] == order[:18]
+    assert rank_visits(order, RankSlots(0, 1, 4)) == order  # one rank: all of it, whole steps
+    with pytest.raises(ValueError, match="rank slots"):
+        rank_visits(order, RankSlots(2, 2, 3))
 
 
 def test_prepare_block_keeps_the_good_rows_of_a_block_in_order(tmp_path):

@@ -1,5 +1,6 @@
 """The distributed service end to end on real Ray (loopback): data streaming past the
-object store, a two-node fit with identical teachers, resume, and a killed worker."""
+object store, a two-node fit with identical teachers, resume, a rerun that repeats the run
+bit for bit, and a killed worker whose restored run ends where the uninterrupted one does."""
 
 from __future__ import annotations
 
@@ -119,10 +120,41 @@ def test_two_node_fit_teacher_identical_and_resume(two_nodes, workdir):
     assert {step for _, step in resumed.ledger.data_starts} == {6}
 
 
-def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
+# A QMT + GMF job whose refits run in the step (the actor pool's finish in any order).
+SYNC = ("train.num_steps=9", "semi.gmf_async=false")
+COMPARED = ("step", "loss", "student_digest", "teacher_digest", "gmf_generator_digest")
+
+
+def reported(summary) -> dict[int, tuple]:
+    """step -> the compared values of each report in the run's final checkpoint."""
+    rows = (Path(summary.checkpoint) / "metrics.jsonl").read_text().splitlines()
+    return {row["step"]: tuple(row[k] for k in COMPARED) for row in map(json.loads, rows)}
+
+
+@pytest.fixture(scope="module")
+def steady(two_nodes, workdir):
+    """The SYNC job run once, uninterrupted."""
+    from omnipq.distributed.trainer import run_training
+
+    return run_training(smoke_config(workdir, "steady", *SYNC), evaluate=False)
+
+
+def test_a_rerun_repeats_the_run_bit_for_bit(steady, workdir):
+    from omnipq.distributed.trainer import run_training
+
+    again = run_training(smoke_config(workdir, "steady-again", *SYNC), evaluate=False)
+    first = reported(steady)
+    assert sorted(first) == [3, 6, 9] and all(np.isfinite(row[1]) for row in first.values())
+    # Each rank read the scans of its own slots of the seeded order, in order, and drew
+    # the same dropout masks and refit quantiles: the same losses and weights at each report.
+    assert reported(again) == first
+    assert first[3][2] != first[9][2]  # the weights moved
+
+
+def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, steady):
     from omnipq.distributed import trainer
 
-    config = smoke_config(workdir, "killed", "train.num_steps=9", "semi.gmf_async=false")
+    config = smoke_config(workdir, "killed", *SYNC)
     outcome: dict = {}
     handles: list = []
 
@@ -190,6 +222,9 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir):
         len(starts) // 2
     )
     assert summary.metrics["teacher_identical"]
+    # Every rank resumed its own random streams and data slots, so the redone steps and
+    # the rest are the uninterrupted run's, bit for bit.
+    assert reported(summary) == reported(steady)
 
 
 def test_each_rank_gets_its_own_refit_draws_back(caplog):

@@ -2,8 +2,14 @@
 
 The pool is streamed: a dataset of visits, (path, epoch) pairs in the run's seeded order
 (:func:`epoch_order`), is read, decoded and preprocessed by Ray Data tasks with fractional
-CPUs, and handed to the Train workers through ``streaming_split(equal=True)`` (Train's
-``DataConfig``). Nothing is materialised, so the pool may be larger than the object store.
+CPUs, and streamed to the Train workers. Nothing is materialised, so the pool may be larger
+than the object store.
+
+Each rank reads a dataset of its own: the visits its slots of each step take in the seeded
+order (:func:`rank_visits`), streamed in order. So which scans a rank trains on at a step
+is a pure function of the job, not of the timing of Ray Data's tasks (a split handed out
+block by block, ``streaming_split``, gives blocks to whichever rank asks first), and a Ray
+run with synchronous refits repeats bit for bit.
 
 A visit's two FPS views are a pure function of (job seed, scan id, epoch), whichever
 task or worker prepares it and whenever: a resumed run sees the views the uninterrupted
@@ -251,6 +257,29 @@ def epoch_order(paths: Sequence[str], num_passes: int, seed: int) -> list[Visit]
     return order
 
 
+class RankSlots(NamedTuple):
+    """Which visits of the seeded order one Train rank reads.
+
+    Step s takes ``world * per_rank`` consecutive visits, rank r the ``per_rank`` of them
+    from ``s * world * per_rank + r * per_rank`` on.
+    """
+
+    rank: int
+    world: int
+    per_rank: int
+
+
+def rank_visits(visits: Sequence[Visit], slots: RankSlots) -> list[Visit]:
+    """The visits of ``slots.rank``, in order; the tail that would not fill a whole step for
+    every rank is dropped, so all ranks get as many visits and start a new pass together."""
+    rank, world, per_rank = slots
+    if not 0 <= rank < world or per_rank < 1:
+        raise ValueError(f"bad rank slots {tuple(slots)}: need 0 <= rank < world, per_rank >= 1")
+    per_step = world * per_rank
+    whole = len(visits) - len(visits) % per_step
+    return [visit for i, visit in enumerate(visits[:whole]) if (i % per_step) // per_rank == rank]
+
+
 def passes_for_run(pool_size: int, scans_per_step: int, num_steps: int, cap: int = 64) -> int:
     """Epochs one streamed pass must hold to feed ``num_steps`` steps of the whole worker group
     (``scans_per_step`` summed over the ranks), plus one for ``drop_last`` and restarts."""
@@ -270,15 +299,19 @@ def scan_dataset(
     ledger=None,
     num_passes: int = 1,
     start: int = 0,
+    slots: RankSlots | None = None,
 ) -> ray.data.Dataset:
     """A lazy, streamed dataset of preprocessed rows (see the module docstring).
 
     One pass of the dataset visits every file ``num_passes`` times, each epoch in its own
     seeded order (:func:`epoch_order`); iterating the dataset again repeats the same visits.
     ``start`` > 0: the seeded order without its first ``start`` visits (a resumed run's data
-    position, :func:`data_start`).
+    position, :func:`data_start`). ``slots``: only one rank's visits of what is left
+    (:func:`rank_visits`); streamed in that order (:func:`ordered_ingest_options`).
     """
     visits = epoch_order(paths, num_passes, base_seed)[start:]
+    if slots is not None:
+        visits = rank_visits(visits, slots)
     # The visits themselves are a few bytes each; the files are read inside the preparing
     # task, so a file's bytes never enter the object store, only its prepared views do.
     ds = ray.data.from_items(
@@ -313,13 +346,35 @@ def data_start(step: int, scans_per_step: int, pool_size: int, num_passes: int) 
     return 0 if total <= 0 else (step * scans_per_step) % total
 
 
+def rank_dataset_name(name: str, rank: int) -> str:
+    """The Train dataset that feeds pool ``name`` to ``rank``."""
+    return f"{name}-rank{rank}"
+
+
+def ordered_ingest_options():
+    """Train's ingest options with Ray Data's ``preserve_order`` on: blocks reach a rank in
+    the order of its visits, not in the order their tasks finish."""
+    from ray.train import DataConfig as TrainDataConfig
+
+    options = TrainDataConfig.default_ingest_options()
+    options.preserve_order = True
+    return options
+
+
 def pool_dataset(
-    config: JobConfig, pools: ScanPools, name: str, ledger=None, start_step: int = 0
+    config: JobConfig,
+    pools: ScanPools,
+    name: str,
+    rank: int,
+    ledger=None,
+    start_step: int = 0,
 ) -> ray.data.Dataset:
-    """The ``labelled`` or ``unlabelled`` dataset of a run, positioned at ``start_step``.
+    """Rank ``rank``'s share of the ``labelled`` or ``unlabelled`` pool of a run, positioned
+    at ``start_step``.
 
     It holds as many epochs as the whole run consumes (:func:`passes_for_run`), in the
-    same seeded order whatever the start, so a resumed run reads on where it stopped.
+    same seeded order whatever the start, so a resumed run reads on where it stopped; of
+    that order, the visits the rank's slots take (:func:`rank_visits`).
     """
     if name == LABELLED:
         paths, per_rank, drop_walls, need_normals = (
@@ -335,7 +390,7 @@ def pool_dataset(
         raise ValueError(f"unknown dataset {name!r}: expected {LABELLED!r} or {UNLABELLED!r}")
     per_step = config.ray.num_workers * per_rank
     passes = passes_for_run(len(paths), per_step, config.train.num_steps)
-    return scan_dataset(
+    dataset = scan_dataset(
         paths,
         pools.filesystem,
         num_points=config.model.num_points,
@@ -346,7 +401,12 @@ def pool_dataset(
         ledger=ledger,
         num_passes=passes,
         start=data_start(start_step, per_step, len(paths), passes),
+        slots=RankSlots(rank, config.ray.num_workers, per_rank),
     )
+    # Each rank executes its datasets in its own process, whose terminal progress bars
+    # would reach the job's log as cursor escapes around every line (the run summary's too).
+    dataset.context.enable_progress_bars = False
+    return dataset
 
 
 # ---------------------------------------------------------------- rows -> StepInputs
@@ -407,8 +467,8 @@ class CyclingShard:
     the capped number of epochs (:func:`passes_for_run`). The data position is not kept
     here: a resumed worker group gets datasets that start where its checkpoint's step left
     the seeded order (``PositionedDataset`` in ``omnipq.distributed.trainer``). All ranks
-    get equal shards (``streaming_split(equal=True)``), so every rank starts its next pass
-    at the same step and the split's epochs stay in lockstep.
+    get as many visits (:func:`rank_visits`), so every rank starts its next pass at the
+    same step and their epochs stay in lockstep.
     """
 
     def __init__(self, shard, batch_size: int, labelled: bool, shuffle_buffer: int = 0):

@@ -32,7 +32,9 @@ from omnipq.distributed.data import (
     UNLABELLED,
     CyclingShard,
     ScanPools,
+    ordered_ingest_options,
     pool_dataset,
+    rank_dataset_name,
     resolve_pools,
     step_inputs_from_views,
 )
@@ -51,6 +53,7 @@ HISTORY_FILE = "metrics.jsonl"
 RANK_SEED_STRIDE = 7919  # per-rank offset of the step generator's seed
 # The checkpoint's ``extra`` key of the synchronous refiners' RNG states, one per rank.
 GMF_GENERATORS = "gmf_generators"
+RANK_RNG_STATES = "rank_rng_states"  # each rank's global python/numpy/torch generators
 
 
 # ---------------------------------------------------------------- worker side
@@ -166,6 +169,24 @@ def _restore_generator(refiner, extra: dict, rank: int, world: int) -> None:
     refiner.restore_generator(states[rank])
 
 
+def _restore_rank_rng(extra: dict, rank: int, world: int) -> bool:
+    """Give this rank the global random streams (dropout above all) it had at the
+    checkpoint; False (nothing restored) when the checkpoint holds no state for it."""
+    from omnipq.training.state import restore_rng_state
+
+    states = extra.get(RANK_RNG_STATES)
+    if states is None or len(states) != world:
+        log.warning(
+            "the checkpoint holds %s random states for %d ranks: the steps after the restore "
+            "draw other dropout masks than an uninterrupted run",
+            "no" if states is None else len(states),
+            world,
+        )
+        return False
+    restore_rng_state(states[rank])
+    return True
+
+
 def _restore(state, checkpoint) -> dict:
     from omnipq.training.checkpoint import load_checkpoint
 
@@ -193,7 +214,12 @@ def _report(state, config, metrics: dict, history: list[dict], is_rank0: bool, e
 def train_worker(loop_config: dict) -> None:
     """The loop every Train worker runs; ``loop_config = {"job": JobConfig, "ledger": handle}``."""
     from omnipq.monitoring.ray_metrics import RayMetricsSink
-    from omnipq.training.state import build_train_state, seed_everything, step_generator
+    from omnipq.training.state import (
+        build_train_state,
+        capture_rng_state,
+        seed_everything,
+        step_generator,
+    )
     from omnipq.training.step import train_step
 
     config: JobConfig = loop_config["job"]
@@ -222,7 +248,10 @@ def train_worker(loop_config: dict) -> None:
         ),
         "restored_gmf_generator_digest": "",  # set once the refiner is built, below
     }
-    seed_everything(config.train.seed + RANK_SEED_STRIDE * rank + state.step)
+    # Each rank its own stream: the one it had at the checkpoint when restoring, so the
+    # steps after a restore draw the uninterrupted run's dropout masks.
+    if checkpoint is None or not _restore_rank_rng(extra, rank, world):
+        seed_everything(config.train.seed + RANK_SEED_STRIDE * rank + state.step)
     state.student = ray.train.torch.prepare_model(state.student)
 
     attempt = ray.get(ledger.start_attempt.remote(restored_step)) if is_rank0 else 0
@@ -231,11 +260,17 @@ def train_worker(loop_config: dict) -> None:
     ledger.register_worker.remote(attempt, rank, os.getpid(), node_id)
 
     with_unlabelled = uses_unlabelled(config.semi.method)
-    labelled = CyclingShard(ray.train.get_dataset_shard(LABELLED), config.train.batch_size, True)
+    labelled = CyclingShard(
+        ray.train.get_dataset_shard(rank_dataset_name(LABELLED, rank)),
+        config.train.batch_size,
+        True,
+    )
     unlabelled = None
     if with_unlabelled:
         per_step = config.semi.unlabelled_per_batch or config.train.batch_size
-        unlabelled = CyclingShard(ray.train.get_dataset_shard(UNLABELLED), per_step, False)
+        unlabelled = CyclingShard(
+            ray.train.get_dataset_shard(rank_dataset_name(UNLABELLED, rank)), per_step, False
+        )
     refiner, bank, gmf_mode = _build_refiner(config, rank)
     # Only the synchronous refiners hold a run-long generator; the actor pool's draws are
     # keyed by each request. The digest is of the states the refiners now hold (a collective).
@@ -269,6 +304,7 @@ def train_worker(loop_config: dict) -> None:
         generators = (
             gather_objects(refiner.generator_state()) if hasattr(refiner, "generator_state") else []
         )
+        rng_states = gather_objects(capture_rng_state())
         summed = RankTotals()
         for row in gathered:
             summed = summed.add(RankTotals(**row["totals"]))
@@ -296,7 +332,8 @@ def train_worker(loop_config: dict) -> None:
         if is_rank0:
             history.append({k: v for k, v in metrics.items() if not isinstance(v, list | dict)})
         # The data position is the step (PositionedDataset); the history rides along.
-        stored = {"history": history} | ({GMF_GENERATORS: generators} if generators else {})
+        stored = {"history": history, RANK_RNG_STATES: rng_states}
+        stored |= {GMF_GENERATORS: generators} if generators else {}
         _report(state, config, metrics, history, is_rank0, stored, sink)
         last_reported = state.step
 
@@ -407,12 +444,14 @@ def latest_checkpoint_step(storage: str, run_name: str) -> int:
 @dataclass(frozen=True)
 class PositionedDataset:
     """The dataset factory Train calls each time it starts a worker group (the first and
-    every restart): the pool in its seeded order from the position of the checkpoint that
-    group restores, so a resumed run reads on instead of starting the order again.
+    every restart): one rank's share of the pool in its seeded order from the position of
+    the checkpoint that group restores, so a resumed run reads on instead of starting the
+    order again.
 
     Fields:
         config, pools: the job and its resolved file lists.
         name: ``labelled`` or ``unlabelled``.
+        rank: the Train rank it feeds.
         ledger: the run's :class:`RunLedger` (bad files; the start of each attempt's data).
         storage: the run's storage root (absolute path or URI, as ``storage_for``).
     """
@@ -420,13 +459,14 @@ class PositionedDataset:
     config: JobConfig
     pools: ScanPools
     name: str
+    rank: int
     ledger: object
     storage: str
 
     def __call__(self):
         step = latest_checkpoint_step(self.storage, self.config.run.name)
-        self.ledger.record_data_start.remote(self.name, step)
-        return pool_dataset(self.config, self.pools, self.name, self.ledger, step)
+        self.ledger.record_data_start.remote(rank_dataset_name(self.name, self.rank), step)
+        return pool_dataset(self.config, self.pools, self.name, self.rank, self.ledger, step)
 
 
 def build_trainer(config: JobConfig, ledger, datasets: dict):
@@ -454,7 +494,11 @@ def build_trainer(config: JobConfig, ledger, datasets: dict):
             checkpoint_config=CheckpointConfig(num_to_keep=r.num_checkpoints_to_keep),
         ),
         datasets=datasets,
-        dataset_config=ray.train.DataConfig(datasets_to_split="all"),
+        # Each rank has datasets of its own (``rank_dataset_name``), read whole and in order:
+        # no split hands a block to whichever rank asks first.
+        dataset_config=ray.train.DataConfig(
+            datasets_to_split=[], execution_options=ordered_ingest_options()
+        ),
     )
 
 
@@ -502,12 +546,21 @@ def run_training(
         on_ledger(ledger)
     pools = resolve_pools(config.data, config.semi.method)
     names = [LABELLED] + ([UNLABELLED] if pools.unlabelled else [])
+    ranks = range(config.ray.num_workers)
     if materialize:  # from the start of the order: the benchmark runs fresh names only
-        datasets = {n: pool_dataset(config, pools, n, ledger).materialize() for n in names}
+        datasets = {
+            rank_dataset_name(n, r): pool_dataset(config, pools, n, r, ledger).materialize()
+            for n in names
+            for r in ranks
+        }
     else:
         path, filesystem = storage_for(config)
         storage = path if filesystem is None else config.ray.storage_path
-        datasets = {n: PositionedDataset(config, pools, n, ledger, storage) for n in names}
+        datasets = {
+            rank_dataset_name(n, r): PositionedDataset(config, pools, n, r, ledger, storage)
+            for n in names
+            for r in ranks
+        }
     trainer = build_trainer(config, ledger, datasets)
     started = time.perf_counter()
     result = trainer.fit()
