@@ -180,18 +180,21 @@ def runs(scored: list[Scored], keys: list[str]) -> list[Scored]:
 def compare(
     scored: list[Scored], methods: list[str], controls: list[str], level: float
 ) -> list[Row]:
-    """Every method against the pooled control runs, on the protocol's view and, where
-    every run has several, on the mean of the views."""
-    control_runs = runs(scored, controls)
-    # The mean of the views only where every run has the same views: else the means
-    # would average different samples of the rooms.
-    views = {len(s.f1) for s in runs(scored, controls + methods)}
-    tested = VIEWS if len(views) == 1 and views != {1} else dict(list(VIEWS.items())[:1])
+    """Every method against the pooled control runs: on the protocol's view, every run;
+    on the mean of the views, the runs scored on all of them (the most any run has), so
+    that no mean averages other samples of the rooms than another's."""
+    everything = runs(scored, controls + methods)
+    most = max(len(s.f1) for s in everything)
+    tested = VIEWS if most > 1 else dict(list(VIEWS.items())[:1])
     rows = []
     for method in methods:
-        treated = runs(scored, [method])
-        paired = len({s.seed for s in treated} & {s.seed for s in control_runs})
         for view, score in tested.items():
+            every = view == "protocol view"
+            treated = [s for s in runs(scored, [method]) if every or len(s.f1) == most]
+            control_runs = [s for s in runs(scored, controls) if every or len(s.f1) == most]
+            if not (treated and control_runs):  # no run of one arm was scored on every view
+                continue
+            paired = len({s.seed for s in treated} & {s.seed for s in control_runs})
             t = [score(s.f1) for s in treated]
             c = [score(s.f1) for s in control_runs]
             t_seeds, c_seeds = [s.seed for s in treated], [s.seed for s in control_runs]

@@ -12,6 +12,11 @@ Weights: a teacher method's cell is scored with its teacher (the grid's number) 
 student; the EMA control's student is the supervised baseline. A key names the grid, the
 cell without its seed and the weights, e.g. ``joint10_2000/ablation-ema_control-p0.1:student``.
 
+A cell whose checkpoint is gone (checkpoints are not committed) can still be listed with
+``--recorded CELL``: its teacher's and student's scores as the run recorded them
+(``result.json``, ``student_eval.json``), on the protocol's view only. Such a record has
+no mean over views; the pairing's view-mean column leaves it out.
+
 Diagnostic only; the command behind results/view_f1.md is printed there:
 
     .venv/bin/python benchmarks/view_f1.py --views 4 \
@@ -47,7 +52,7 @@ class Scored(NamedTuple):
 
     key: str  # grid/cell-without-seed:weights
     seed: int
-    f1: tuple[float, ...]
+    f1: tuple[float, ...]  # one entry: the protocol's view only (a recorded score)
 
 
 def cell_key(cell: Path, weights: str) -> tuple[str, int]:
@@ -60,7 +65,8 @@ def cell_key(cell: Path, weights: str) -> tuple[str, int]:
 
 def paired(scored: list[Scored], reference: str) -> dict[str, dict[int, tuple[float, float]]]:
     """key -> seed -> (difference on view 0, difference on the mean over views), in F1
-    points, for every key but ``reference`` against the reference of the same seed."""
+    points, for every key but ``reference`` against the reference of the same seed; the
+    second is NaN unless both were scored on the same several views."""
     base = {s.seed: s.f1 for s in scored if s.key == reference}
     if not base:
         raise ValueError(f"no cell scored as the reference {reference!r}")
@@ -69,9 +75,10 @@ def paired(scored: list[Scored], reference: str) -> dict[str, dict[int, tuple[fl
         if s.key == reference or s.seed not in base:
             continue
         ref = base[s.seed]
+        both_viewed = len(s.f1) == len(ref) > 1
         out.setdefault(s.key, {})[s.seed] = (
             s.f1[0] - ref[0],
-            float(np.mean(s.f1)) - float(np.mean(ref)),
+            float(np.mean(s.f1)) - float(np.mean(ref)) if both_viewed else float("nan"),
         )
     return out
 
@@ -84,8 +91,16 @@ def load_scores(path: Path) -> list[Scored]:
     return [Scored(r["key"], int(r["seed"]), tuple(r["f1"])) for r in json.loads(path.read_text())]
 
 
+def signed(difference: float) -> str:
+    return "n/a" if np.isnan(difference) else f"{difference:+.1f}"
+
+
 def mean_and_spread(differences: list[float]) -> str:
-    """``+m.m (s.d. s.s)`` over seeds, the sample s.d.; one seed has no spread."""
+    """``+m.m (s.d. s.s)`` over the seeds that have a difference (not NaN), the sample s.d.;
+    one seed has no spread."""
+    differences = [d for d in differences if not np.isnan(d)]
+    if not differences:
+        return "n/a"
     if len(differences) == 1:
         return f"{differences[0]:+.1f}"
     return f"{np.mean(differences):+.1f} (s.d. {np.std(differences, ddof=1):.1f})"
@@ -112,6 +127,19 @@ def score_cell(cell: Path, views: int) -> list[Scored]:
     return out
 
 
+def recorded_scores(cell: Path) -> list[Scored]:
+    """A finished cell's scores as its run recorded them, on the protocol's view only:
+    the weights its ``result.json`` evaluated and, for a teacher method, the student's
+    ``student_eval.json``."""
+    summary = json.loads((cell / "result.json").read_text())["summary"]
+    out = [Scored(*cell_key(cell, summary["eval_weights"]), (100 * summary["final_eval"]["f1"],))]
+    student = cell / "student_eval.json"
+    if summary["eval_weights"] == "teacher" and student.is_file():
+        f1 = json.loads(student.read_text())["f1"]
+        out.append(Scored(*cell_key(cell, "student"), (100 * f1,)))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("cells", nargs="*", type=Path, help="cell folders with a checkpoint")
@@ -124,6 +152,13 @@ def main() -> None:
         default=[],
         help="scores written earlier with --save, listed and paired too (repeatable)",
     )
+    parser.add_argument(
+        "--recorded",
+        type=Path,
+        action="append",
+        default=[],
+        help="a finished cell without its checkpoint: its recorded protocol-view scores",
+    )
     parser.add_argument("--save", type=Path, help="write every score listed here as JSON")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -134,17 +169,16 @@ def main() -> None:
     print(f"| weights | seed | {header} | mean | s.d. over views |")
     print("|---|---|" + "---|" * args.views + "---|---|")
     earlier = [s for path in args.load for s in load_scores(path)]
+    earlier += [s for cell in args.recorded for s in recorded_scores(cell)]
     scored = []
     new = (s for cell in sorted(args.cells) for s in score_cell(cell, args.views))
     for s in itertools.chain(earlier, new):  # new cells are printed as they are scored
-        if len(s.f1) != args.views:
+        if len(s.f1) not in (1, args.views):
             raise SystemExit(f"{s.key} seed {s.seed}: {len(s.f1)} views, not {args.views}")
         scored.append(s)
-        cells = " | ".join(f"{f:.1f}" for f in s.f1)
-        print(
-            f"| {s.key} | {s.seed} | {cells} | {np.mean(s.f1):.1f} | {np.std(s.f1):.1f} |",
-            flush=True,
-        )
+        cells = " | ".join(f"{f:.1f}" for f in s.f1) + " | " * (args.views - len(s.f1))
+        spread = f"{np.mean(s.f1):.1f} | {np.std(s.f1):.1f}" if len(s.f1) > 1 else "|"
+        print(f"| {s.key} | {s.seed} | {cells} | {spread} |", flush=True)
     if args.save is not None:
         save_scores(args.save, scored)
     if not args.reference:
@@ -160,8 +194,8 @@ def main() -> None:
         first = [by_seed[s][0] for s in seeds]
         averaged = [by_seed[s][1] for s in seeds]
         print(
-            f"| {key} | {' / '.join(f'{d:+.1f}' for d in first)} | "
-            f"{' / '.join(f'{d:+.1f}' for d in averaged)} | "
+            f"| {key} | {' / '.join(signed(d) for d in first)} | "
+            f"{' / '.join(signed(d) for d in averaged)} | "
             f"{mean_and_spread(first)} | {mean_and_spread(averaged)} |"
         )
 

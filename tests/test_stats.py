@@ -175,6 +175,25 @@ def test_the_significance_rows_count_a_run_loaded_twice_once(monkeypatch, tmp_pa
         )
 
 
+def test_a_protocol_only_run_counts_on_the_protocol_view_and_not_in_the_mean_of_views(
+    monkeypatch,
+):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import significance
+    from view_f1 import Scored
+
+    method = [Scored("g/m:teacher", s, (25.0 + s, 27.0 + s)) for s in range(3)]
+    method.append(Scored("g/m:teacher", 3, (18.0,)))  # its checkpoint gone: as recorded
+    control = [Scored("g/c:student", s, (20.0 - s, 21.0)) for s in range(4)]
+    rows = significance.compare(method + control, ["g/m:teacher"], ["g/c:student"], 0.95)
+    assert [(r.view, r.num_runs, r.num_controls, r.paired_seeds) for r in rows] == [
+        ("protocol view", 4, 4, 4),
+        ("mean of views", 3, 4, 3),
+    ]
+    assert rows[0].unpaired == permutation_test([25.0, 26.0, 27.0, 18.0], [20.0, 19.0, 18.0, 17.0])
+    assert rows[1].unpaired == permutation_test([26.0, 27.0, 28.0], [20.5, 20.0, 19.5, 19.0])
+
+
 def test_a_grid_table_is_read_as_one_view_runs_in_percent(monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import significance

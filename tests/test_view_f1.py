@@ -3,6 +3,8 @@ which scores a cell on several FPS views and pairs cells by seed."""
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 
 import pytest
@@ -64,6 +66,24 @@ def test_cells_pair_by_seed_within_their_grid_and_weights(view_f1):
     assert view_f1.mean_and_spread([5.0, -2.0]) == "+1.5 (s.d. 4.9)"
     with pytest.raises(ValueError, match="no cell scored as the reference"):
         view_f1.paired(scored, "g/other:student")
+
+
+def test_a_recorded_cell_is_its_runs_protocol_scores_and_pairs_on_view_0_only(view_f1, tmp_path):
+    cell = tmp_path / "joint" / "cells" / "semi-qmt_gmf-p0.1-s6"
+    cell.mkdir(parents=True)
+    summary = {"eval_weights": "teacher", "final_eval": {"f1": 0.25, "tp": 3}}
+    (cell / "result.json").write_text(json.dumps({"summary": summary}))
+    (cell / "student_eval.json").write_text(json.dumps({"f1": 0.2462, "tp": 2}))
+    recorded = view_f1.recorded_scores(cell)
+    assert recorded == [
+        view_f1.Scored("joint/semi-qmt_gmf-p0.1:teacher", 6, (25.0,)),
+        view_f1.Scored("joint/semi-qmt_gmf-p0.1:student", 6, (pytest.approx(24.62),)),
+    ]
+    base = view_f1.Scored("joint/base:student", 6, (29.0, 27.0))
+    (difference,) = view_f1.paired([base, recorded[0]], "joint/base:student").values()
+    assert difference[6][0] == -4.0 and math.isnan(difference[6][1])
+    assert view_f1.mean_and_spread([float("nan"), 2.0]) == "+2.0"
+    assert view_f1.mean_and_spread([float("nan")]) == "n/a"
 
 
 def test_saved_scores_load_back_equal(view_f1, tmp_path):
