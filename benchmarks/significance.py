@@ -86,12 +86,13 @@ JOINT_METHODS = tuple(f"joint10_2000/semi-{m}-p0.1:teacher" for m in ("qmt_gmf",
 OMNI_JOINT = "omni_joint_2000/view_f1.json"
 REPORT = [
     Plan(
-        "joint10_2000 against the supervised baseline: the students of the EMA control and "
-        "of its rerun at QMT weight 0",
+        "joint10_2000 against the supervised baseline: the students of the EMA control, "
+        "of its rerun at QMT weight 0 and of its rerun on another CPU",
         (JOINT,),
         (
             "joint10_2000/ablation-ema_control-p0.1:student",
             "joint10_2000_zero/semi-qmt-p0.1:student",
+            "joint10_2000_rerun/ablation-ema_control-p0.1:student",
         ),
         JOINT_METHODS,
         plan_runs=True,
@@ -102,6 +103,7 @@ REPORT = [
         (
             "joint10_2000/ablation-ema_control-p0.1:teacher",
             "joint10_2000_zero/semi-qmt-p0.1:teacher",
+            "joint10_2000_rerun/ablation-ema_control-p0.1:teacher",
         ),
         JOINT_METHODS,
     ),
