@@ -188,12 +188,14 @@ def compare(
     everything = runs(scored, controls + methods)
     most = max(len(s.f1) for s in everything)
     tested = VIEWS if most > 1 else dict(list(VIEWS.items())[:1])
+    all_controls = runs(scored, controls)
     rows = []
     for method in methods:
+        all_treated = runs(scored, [method])
         for view, score in tested.items():
             every = view == "protocol view"
-            treated = [s for s in runs(scored, [method]) if every or len(s.f1) == most]
-            control_runs = [s for s in runs(scored, controls) if every or len(s.f1) == most]
+            treated = [s for s in all_treated if every or len(s.f1) == most]
+            control_runs = [s for s in all_controls if every or len(s.f1) == most]
             if not (treated and control_runs):  # no run of one arm was scored on every view
                 continue
             paired = len({s.seed for s in treated} & {s.seed for s in control_runs})

@@ -154,19 +154,29 @@ def generators_digest(states: list) -> str:
     return digest.hexdigest()
 
 
+def _rank_state(extra: dict, key: str, rank: int, world: int, what: str, lost: str):
+    """This rank's entry of the per-rank list ``extra[key]`` a checkpoint holds; None (and a
+    warning that the steps after the restore ``lost``) when it holds none for this world."""
+    states = extra.get(key)
+    if states is None or len(states) != world:
+        log.warning(
+            "the checkpoint holds %s %s for %d ranks: the %s than an uninterrupted run",
+            "no" if states is None else len(states),
+            what,
+            world,
+            lost,
+        )
+        return None
+    return states[rank]
+
+
 def _restore_generator(refiner, extra: dict, rank: int, world: int) -> None:
     """Give this rank's synchronous refiner the draws it had at the checkpoint, so the refits
     after a restore take the size quantiles the uninterrupted run would have taken."""
-    states = extra.get(GMF_GENERATORS)
-    if states is None or len(states) != world:
-        log.warning(
-            "the checkpoint holds %s GMF generator states for %d ranks: the refits after the "
-            "restore draw other size quantiles than an uninterrupted run",
-            "no" if states is None else len(states),
-            world,
-        )
-        return
-    refiner.restore_generator(states[rank])
+    lost = "refits after the restore draw other size quantiles"
+    state = _rank_state(extra, GMF_GENERATORS, rank, world, "GMF generator states", lost)
+    if state is not None:
+        refiner.restore_generator(state)
 
 
 def _restore_rank_rng(extra: dict, rank: int, world: int) -> bool:
@@ -174,17 +184,11 @@ def _restore_rank_rng(extra: dict, rank: int, world: int) -> bool:
     checkpoint; False (nothing restored) when the checkpoint holds no state for it."""
     from omnipq.training.state import restore_rng_state
 
-    states = extra.get(RANK_RNG_STATES)
-    if states is None or len(states) != world:
-        log.warning(
-            "the checkpoint holds %s random states for %d ranks: the steps after the restore "
-            "draw other dropout masks than an uninterrupted run",
-            "no" if states is None else len(states),
-            world,
-        )
-        return False
-    restore_rng_state(states[rank])
-    return True
+    lost = "steps after the restore draw other dropout masks"
+    state = _rank_state(extra, RANK_RNG_STATES, rank, world, "random states", lost)
+    if state is not None:
+        restore_rng_state(state)
+    return state is not None
 
 
 def _restore(state, checkpoint) -> dict:
