@@ -8,8 +8,11 @@
    run is measured twice: alone, and beside a task doing a worker's compute (no DDP), which
    loads the cores as the 2-worker run does; the difference to that row is communication.
 3. GMF refits/s: actor pool with 1 and 2 actors vs the in-process refiner.
+4. (``schedule``) What the delivery schedule costs: a QMT + GMF run with 2 workers and the
+   actor pool, each refit handed to the bank 2 steps after its request (the default) vs as
+   soon as it is back (``semi.gmf_delivery_lag = 0``), alternated and paired.
 
-    .venv/bin/python benchmarks/bench_ray.py [--quick] [--parts data,train,gmf,split]
+    .venv/bin/python benchmarks/bench_ray.py [--quick] [--parts data,train,gmf,split,schedule]
 """
 
 from __future__ import annotations
@@ -348,6 +351,31 @@ def bench_train(config) -> list[tuple[str, float, float]]:
     return rows
 
 
+def bench_schedule(config, repeats: int) -> list[tuple[str, float, float]]:
+    """Steps/s of the smoke job's 2 workers (data wait included) with asynchronous refits,
+    scheduled (lag 2, the default) and unscheduled (lag 0), alternated ``repeats`` times;
+    also the lag 1 the step waits at most one step of refits for."""
+    from omnipq.distributed.trainer import run_training
+
+    rates: dict[int, list[float]] = {0: [], 2: [], 1: []}
+    for repeat in range(repeats):
+        for lag, out in rates.items():
+            c = replace(
+                config,
+                run=replace(config.run, name=f"bench-schedule-{lag}-{repeat}-{os.getpid()}"),
+                semi=replace(config.semi, gmf_async=True, gmf_delivery_lag=lag),
+            )
+            totals = run_training(c, evaluate=False).metrics["totals"]
+            out.append(totals["steps"] / (totals["step_s"] + totals["data_wait_s"]))
+    return paired_median_rows(
+        ("QMT + GMF steps/s per worker, 2 workers, refits as they come back (lag 0)", rates[0]),
+        [
+            (f"QMT + GMF steps/s per worker, 2 workers, scheduled (lag {lag})", rates[lag])
+            for lag in (2, 1)
+        ],
+    )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
@@ -391,6 +419,8 @@ def main() -> int:
         rows += bench_train(config)
     if "gmf" in parts:
         rows += bench_gmf(8 if args.quick else 24)
+    if "schedule" in parts:
+        rows += bench_schedule(config, repeats)
     ray.shutdown()
     lines = [
         f"command: `{' '.join([Path(sys.executable).name, *sys.argv])}`  ",

@@ -251,6 +251,12 @@ class SemiConfig:
     # previous visit, one epoch of the unlabelled pool earlier (pool / unlabelled_per_batch
     # steps), so a limit below that turns GMF off.
     gmf_max_label_age: int = 0
+    # Asynchronous mode: > 0 hands each refit over (into the bank) exactly this many steps
+    # after the step that asked for it, waiting for a late one (omnipq.semi.refiner.
+    # ScheduledRefiner), so a run repeats bit for bit; the refits of the last gmf_delivery_lag
+    # steps overlap with training. 0: each refit is used from whichever step it is back by,
+    # never waiting, and the run depends on timing.
+    gmf_delivery_lag: int = 2
     unlabelled_per_batch: int = 0  # 0: same as the labelled batch size
     # An extension beyond the paper (omnipq.semi.support), off at 0: on unlabelled scans, the
     # student's final-head proposals whose face is covered by in-plane points in less than
@@ -507,6 +513,8 @@ def validate_config(config: JobConfig) -> None:
         )
     if config.semi.gmf_max_label_age < 0:
         raise ConfigError("semi.gmf_max_label_age must be >= 0 (0: no limit)")
+    if config.semi.gmf_delivery_lag < 0:
+        raise ConfigError("semi.gmf_delivery_lag must be >= 0 (0: as each refit is back)")
     if config.semi.gmf_refit_steps < 1 or config.semi.gmf_reach < 0:
         raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")
     if not 0 <= config.eval.min_coverage <= 1:

@@ -49,6 +49,8 @@ def test_wrong_type_is_an_error_naming_the_key():
         config_from_dict({"semi": {"gmf_pick": "top"}})
     with pytest.raises(ConfigError, match="semi.gmf_max_label_age"):
         config_from_dict({"semi": {"gmf_max_label_age": -1}})
+    with pytest.raises(ConfigError, match="semi.gmf_delivery_lag must be >= 0"):
+        config_from_dict({"semi": {"gmf_delivery_lag": -1}})
     with pytest.raises(ConfigError, match="train.seed"):
         config_from_dict({"train": {"seed": -1}})
 

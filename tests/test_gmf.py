@@ -676,3 +676,30 @@ def test_iterative_refit_of_one_step_without_reach_is_the_single_refit():
     # No step: nothing is a pseudo-label, the input comes back unchanged.
     none = refine_walls_iteratively(args[0][0], args[1][0], args[3], args[4], steps=0)
     assert not none.valid.any() and torch.equal(none.quads, args[3])
+
+
+def test_the_bank_goes_through_a_weights_only_checkpoint_unchanged(tmp_path):
+    quad = np.arange(8, dtype=np.float32)
+    labels = [
+        RefinedQuad("scan_b", 7, quad + 1, 120, 0.5, quad),
+        RefinedQuad("scan_a", 9, quad + 2, 300, 0.25, quad - 1),
+    ]
+    bank = PseudoLabelBank()
+    bank.update(labels)
+    path = tmp_path / "bank.pt"
+    torch.save({"bank": bank.state()}, path)
+    restored = PseudoLabelBank()
+    restored.update([RefinedQuad("scan_c", 1, quad, 50, 0.1, quad)])  # replaced, not merged
+    restored.restore(torch.load(path, weights_only=True)["bank"])
+    assert restored.digest() == bank.digest() and len(restored) == 2
+    for label in labels:
+        back = restored.lookup(label.scan_id)
+        assert (back.scan_id, back.teacher_step, back.num_kept, back.seconds) == (
+            label.scan_id,
+            label.teacher_step,
+            label.num_kept,
+            label.seconds,
+        )
+        np.testing.assert_array_equal(back.quad, label.quad)
+        np.testing.assert_array_equal(back.teacher_quad, label.teacher_quad)
+        assert back.quad.dtype == np.float32

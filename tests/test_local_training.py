@@ -147,9 +147,15 @@ def test_parse_overrides_reads_toml_literals():
 
 def resume_job(dataset, tmp_path: Path, method: str) -> JobConfig:
     """``job`` with an eval every 2 steps and every teacher quad eligible for a GMF refit (the
-    tiny model's scores are low)."""
-    config = job(dataset, tmp_path, method, eval_every=2)
-    return replace(config, semi=replace(config.semi, gmf_min_score=0.0))
+    tiny model's scores are low). ``qmt_gmf_scheduled``: QMT + GMF in asynchronous mode,
+    each refit handed to the bank one step after its request (semi.gmf_delivery_lag), one
+    of the two unlabelled rooms a step: a room's label dates from its visit two steps back."""
+    scheduled = method == "qmt_gmf_scheduled"
+    config = job(dataset, tmp_path, "qmt_gmf" if scheduled else method, eval_every=2)
+    semi = replace(config.semi, gmf_min_score=0.0)
+    if scheduled:
+        semi = replace(semi, gmf_async=True, gmf_delivery_lag=1, unlabelled_per_batch=1)
+    return replace(config, semi=semi)
 
 
 def read_lines(config: JobConfig) -> list[dict]:
@@ -157,14 +163,19 @@ def read_lines(config: JobConfig) -> list[dict]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["qmt", "qmt_gmf"])
+@pytest.mark.parametrize("method", ["qmt", "qmt_gmf", "qmt_gmf_scheduled"])
 def test_resume_is_an_exact_continuation(dataset, tmp_path, method):
     # eval_every=2 puts an eval line at the checkpoint's step and one after it.
     straight = resume_job(dataset, tmp_path / "a", method)
     summary = train_local(straight, resume=False, progress=False)
     assert summary["steps"] == 6 and summary["num_bad_files"] == 1
-    if method == "qmt_gmf":  # the refits draw random quantiles: they must be used here
+    if method != "qmt":  # the refits draw random quantiles: they must be used here
         assert summary["pseudo_labels"]["accepted"] > 0
+    if method == "qmt_gmf_scheduled":
+        # Step 3 uses the bank's label of step 1, step 4 the refit of step 2 that the
+        # step-3 checkpoint holds in flight: the resume needs both back.
+        after = [x for x in read_lines(straight) if x["kind"] == "train" and x["step"] >= 3]
+        assert any(x["gmf"] > 0 for x in after)
 
     # A crash between checkpoints: the run got to step 5, its last checkpoint is step 3's.
     split = resume_job(dataset, tmp_path / "b", method)

@@ -164,3 +164,81 @@ def test_killed_actor_work_is_retried_on_another(ray_cluster):
     assert all(r.quad is not None and abs(r.quad[0] - WALL_X) < 0.05 for r in results)
     # A retried request refits exactly as it would have on the actor that died.
     assert_same_refits(results, in_process_quads(requests, seed=0))
+
+
+def test_a_schedule_hands_each_refit_over_lag_steps_after_its_request(ray_cluster, tmp_path):
+    import torch
+
+    from omnipq.semi.refiner import ScheduledRefiner
+
+    config = RayConfig(
+        num_gmf_actors=2, cpus_per_gmf_actor=0.5, gmf_queue_size=8, gmf_timeout_s=120
+    )
+    scheduled = ScheduledRefiner(GmfActorPool(SEMI, config, seed=4), lag=2, timeout_s=120)
+    requests = {
+        s: [wall_request(f"d{s}{i}", s, seed=30 + 2 * s + i) for i in range(2)] for s in range(4)
+    }
+    handed = {}
+    for step in range(4):
+        assert scheduled.submit(requests[step]) == 2
+        handed[step], lost = scheduled.deliver(step)
+        assert lost == 0
+    # Whenever the actors finished, step s got step s - 2's refits, in scan order, exactly
+    # as the pure refit computes them.
+    assert [[r.scan_id for r in handed[s]] for s in range(4)] == [
+        [],
+        [],
+        ["d00", "d01"],
+        ["d10", "d11"],
+    ]
+    assert_same_refits(handed[2] + handed[3], in_process_quads(requests[0] + requests[1], seed=4))
+
+    # A checkpoint of the refits in flight (steps 2 and 3), read back weights-only in a
+    # fresh schedule over a fresh pool, hands them over at the uninterrupted run's steps.
+    path = tmp_path / "pending.pt"
+    torch.save({"pending": scheduled.pending_state()}, path)
+    scheduled.close()
+    restored = ScheduledRefiner(GmfActorPool(SEMI, config, seed=4), lag=2, timeout_s=120)
+    restored.restore_pending(torch.load(path, weights_only=True)["pending"])
+    for step, due in ((4, requests[2]), (5, requests[3])):
+        results, lost = restored.deliver(step)
+        assert lost == 0
+        assert_same_refits(results, in_process_quads(due, seed=4))
+    assert restored.deliver(6) == ([], 0)
+    restored.close()
+
+
+def test_a_schedule_waits_for_room_rather_than_let_a_full_pool_drop(ray_cluster):
+    from omnipq.semi.refiner import ScheduledRefiner
+
+    # Two refits a step, three steps in flight, a queue of two: the pool alone would drop
+    # whichever requests came while the earlier ones were out.
+    config = RayConfig(
+        num_gmf_actors=1, cpus_per_gmf_actor=0.5, gmf_queue_size=2, gmf_timeout_s=120
+    )
+    pool = GmfActorPool(SEMI, config, seed=0)
+    scheduled = ScheduledRefiner(pool, lag=3, timeout_s=120, capacity=2)
+    for step in range(3):
+        assert scheduled.submit([wall_request(f"r{step}{i}", step, seed=i) for i in range(2)]) == 2
+        assert scheduled.deliver(step) == ([], 0)
+    handed = [scheduled.deliver(step) for step in range(3, 6)]
+    assert [[r.scan_id for r in results] for results, _ in handed] == [
+        [f"r{s}0", f"r{s}1"] for s in range(3)
+    ]
+    assert pool.stats.dropped_queue_full == 0 and all(lost == 0 for _, lost in handed)
+    scheduled.close()
+
+
+def test_a_scheduled_refit_that_never_comes_back_is_lost_and_counted(ray_cluster):
+    from omnipq.semi.refiner import ScheduledRefiner
+
+    # The pool abandons every request at once, as it would one stuck on a dead node.
+    config = RayConfig(
+        num_gmf_actors=1, cpus_per_gmf_actor=0.5, gmf_queue_size=4, gmf_timeout_s=0.0
+    )
+    scheduled = ScheduledRefiner(GmfActorPool(SEMI, config, seed=0), lag=1, timeout_s=0.5)
+    scheduled.submit([wall_request("gone", 0, seed=0)])
+    assert scheduled.deliver(0) == ([], 0)  # not due yet
+    assert scheduled.deliver(1) == ([], 1)  # due, and out past the wait: lost
+    assert scheduled.deliver(2) == ([], 0)  # counted once
+    scheduled.close()

@@ -1,6 +1,7 @@
 """The distributed service end to end on real Ray (loopback): data streaming past the
-object store, a two-node fit with identical teachers, resume, a rerun that repeats the run
-bit for bit, and a killed worker whose restored run ends where the uninterrupted one does."""
+object store, a two-node fit with identical teachers, resume, reruns that repeat the run
+bit for bit (refits in the step, or on the actor pool on a schedule), and a killed worker
+whose restored run ends where the uninterrupted one does."""
 
 from __future__ import annotations
 
@@ -120,9 +121,16 @@ def test_two_node_fit_teacher_identical_and_resume(two_nodes, workdir):
     assert {step for _, step in resumed.ledger.data_starts} == {6}
 
 
-# A QMT + GMF job whose refits run in the step (the actor pool's finish in any order).
-SYNC = ("train.num_steps=9", "semi.gmf_async=false")
+# QMT + GMF jobs that repeat bit for bit: refits run in the step (sync), or on the actor
+# pool, each handed over two steps after its request (scheduled; the pool's finish in any
+# order, so without the schedule the step a label is first used at depends on timing).
+MODES = {
+    "sync": ("train.num_steps=9", "semi.gmf_async=false"),
+    "scheduled": ("train.num_steps=9", "semi.gmf_async=true", "semi.gmf_delivery_lag=2"),
+}
+GMF_MODES = {"sync": "sync-in-process", "scheduled": "async-actor-pool"}
 COMPARED = ("step", "loss", "student_digest", "teacher_digest", "gmf_generator_digest")
+COMPARED += ("bank_digest", "pseudo_labels_accepted")
 
 
 def reported(summary) -> dict[int, tuple]:
@@ -131,30 +139,35 @@ def reported(summary) -> dict[int, tuple]:
     return {row["step"]: tuple(row[k] for k in COMPARED) for row in map(json.loads, rows)}
 
 
-@pytest.fixture(scope="module")
-def steady(two_nodes, workdir):
-    """The SYNC job run once, uninterrupted."""
+@pytest.fixture(scope="module", params=sorted(MODES))
+def steady(request, two_nodes, workdir):
+    """(mode, the mode's job run once, uninterrupted)."""
     from omnipq.distributed.trainer import run_training
 
-    return run_training(smoke_config(workdir, "steady", *SYNC), evaluate=False)
+    mode = request.param
+    return mode, run_training(smoke_config(workdir, f"steady-{mode}", *MODES[mode]), False)
 
 
 def test_a_rerun_repeats_the_run_bit_for_bit(steady, workdir):
     from omnipq.distributed.trainer import run_training
 
-    again = run_training(smoke_config(workdir, "steady-again", *SYNC), evaluate=False)
-    first = reported(steady)
+    mode, summary = steady
+    again = run_training(smoke_config(workdir, f"again-{mode}", *MODES[mode]), evaluate=False)
+    first = reported(summary)
     assert sorted(first) == [3, 6, 9] and all(np.isfinite(row[1]) for row in first.values())
-    # Each rank read the scans of its own slots of the seeded order, in order, and drew
-    # the same dropout masks and refit quantiles: the same losses and weights at each report.
+    # Each rank read the scans of its own slots of the seeded order, in order, drew the
+    # same dropout masks and refit quantiles, and its bank took the same labels at the same
+    # steps: the same losses, labels and weights at each report.
     assert reported(again) == first
     assert first[3][2] != first[9][2]  # the weights moved
+    assert summary.metrics["bank_size"] > 0 and summary.gmf_mode == GMF_MODES[mode]
 
 
 def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, steady):
     from omnipq.distributed import trainer
 
-    config = smoke_config(workdir, "killed", *SYNC)
+    mode, uninterrupted = steady
+    config = smoke_config(workdir, f"killed-{mode}", *MODES[mode])
     outcome: dict = {}
     handles: list = []
 
@@ -192,7 +205,7 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, stea
     assert not thread.is_alive(), "the restarted run did not finish within 600 s of the kill"
     assert "error" not in outcome, f"the run failed: {outcome.get('error')!r}"
     summary = outcome["summary"]
-    assert summary.steps == 9 and summary.gmf_mode == "sync-in-process"
+    assert summary.steps == 9 and summary.gmf_mode == GMF_MODES[mode]
     assert summary.ledger.num_attempts == 2
     (restored,) = summary.ledger.restored_from_steps
     assert restored in (3, 6) and restored <= step_at_kill
@@ -204,27 +217,30 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, stea
     (at_restore,) = [row for row in history if row["step"] == restored and row["attempt"] == 1]
     assert summary.metrics["restored_teacher_digest"] == at_restore["teacher_digest"]
     assert summary.metrics["restored_student_digest"] == at_restore["student_digest"]
-    # ... and so did each rank's refit draws: the restarted refiners hold the generator
-    # states the checkpoint's report gathered, which had moved on from their seeds.
-    seeded = trainer.generators_digest(
-        [
-            torch.Generator()
-            .manual_seed(config.train.seed + trainer.RANK_SEED_STRIDE * r)
-            .get_state()
-            for r in range(2)
-        ]
-    )
-    assert at_restore["gmf_generator_digest"] not in ("", seeded)
-    assert summary.metrics["restored_gmf_generator_digest"] == at_restore["gmf_generator_digest"]
+    if mode == "sync":
+        # ... and so did each rank's refit draws: the restarted refiners hold the generator
+        # states the checkpoint's report gathered, which had moved on from their seeds.
+        seeded = trainer.generators_digest(
+            [
+                torch.Generator()
+                .manual_seed(config.train.seed + trainer.RANK_SEED_STRIDE * r)
+                .get_state()
+                for r in range(2)
+            ]
+        )
+        assert at_restore["gmf_generator_digest"] not in ("", seeded)
+        restored_generators = summary.metrics["restored_gmf_generator_digest"]
+        assert restored_generators == at_restore["gmf_generator_digest"]
     # The restarted group's datasets start at the restored step's data position.
     starts = summary.ledger.data_starts
     assert [step for _, step in starts] == [0] * (len(starts) // 2) + [restored] * (
         len(starts) // 2
     )
     assert summary.metrics["teacher_identical"]
-    # Every rank resumed its own random streams and data slots, so the redone steps and
-    # the rest are the uninterrupted run's, bit for bit.
-    assert reported(summary) == reported(steady)
+    # Every rank resumed its own random streams and data slots (and, scheduled, the bank
+    # and its refits in flight), so the redone steps and the rest are the uninterrupted
+    # run's, bit for bit.
+    assert reported(summary) == reported(uninterrupted)
 
 
 def test_each_rank_gets_its_own_refit_draws_back(caplog):

@@ -444,8 +444,9 @@ def test_synchronous_gmf_gives_no_pseudo_label_when_this_steps_refit_fails():
     )
     assert metrics.pseudo_labels_requested > 0 and metrics.pseudo_labels_accepted == 0
     assert metrics.gmf == 0.0  # the older label in the bank is not used
-    # the asynchronous mode does use it (a refit from an earlier teacher step)
-    async_config = replace(config, semi=replace(config.semi, gmf_async=True))
+    # the asynchronous mode does use it (a refit from an earlier teacher step; unscheduled:
+    # the refiner's results are taken as they come)
+    async_config = replace(config, semi=replace(config.semi, gmf_async=True, gmf_delivery_lag=0))
     state = build_train_state(async_config, "cpu")
     metrics = train_step(
         state, inputs, async_config, _FailingRefiner(config.semi), bank, step_generator(0, 0)
@@ -474,7 +475,9 @@ class _RecordingRefiner(InProcessRefiner):
 def test_the_step_refits_each_scenes_best_quad_when_told_to():
     base = tiny_config("gmf")
     # min_score 0: every quad is a candidate, so a uniform draw would rarely be the best one
-    semi = replace(base.semi, gmf_async=True, gmf_pick="best", gmf_min_score=0.0)
+    semi = replace(
+        base.semi, gmf_async=True, gmf_delivery_lag=0, gmf_pick="best", gmf_min_score=0.0
+    )
     config = replace(base, semi=semi)
     state = build_train_state(config, "cpu")
     inputs = stream_for(config, *rooms()).batch_at(0)

@@ -54,6 +54,10 @@ RANK_SEED_STRIDE = 7919  # per-rank offset of the step generator's seed
 # The checkpoint's ``extra`` key of the synchronous refiners' RNG states, one per rank.
 GMF_GENERATORS = "gmf_generators"
 RANK_RNG_STATES = "rank_rng_states"  # each rank's global python/numpy/torch generators
+# Asynchronous GMF: the bank's labels (the same on every rank) and, with a delivery schedule,
+# each rank's refits taken and not yet handed over.
+GMF_BANK = "gmf_bank"
+GMF_PENDING = "gmf_pending"
 
 
 # ---------------------------------------------------------------- worker side
@@ -109,6 +113,18 @@ class RankSharedRefiner:
     def poll(self, timeout_s: float = 0.0) -> list:
         return [r for part in gather_objects(self.pool.poll(timeout_s)) for r in part]
 
+    def deliver(self, step: int) -> tuple[list, int]:
+        """Every rank's refits due at ``step`` (rank order; each rank's own in its
+        ``ScheduledRefiner``'s order), and how many of this rank's were lost. A collective."""
+        results, lost = self.pool.deliver(step)
+        return [r for part in gather_objects(results) for r in part], lost
+
+    def pending_state(self) -> list[dict]:
+        return self.pool.pending_state()
+
+    def restore_pending(self, records: list[dict]) -> None:
+        self.pool.restore_pending(records)
+
     @property
     def queue_depth(self) -> int:
         return self.pool.queue_depth
@@ -132,14 +148,16 @@ def _build_refiner(config: JobConfig, rank: int):
 
     if config.semi.gmf_async:
         from omnipq.distributed.gmf_pool import GmfActorPool
+        from omnipq.semi.refiner import ScheduledRefiner
 
         # One seed on every rank: a request's refit is then the same whichever rank, actor or
         # restored worker group computes it (the draws are keyed by the request).
-        return (
-            RankSharedRefiner(GmfActorPool(config.semi, config.ray, seed=config.train.seed)),
-            PseudoLabelBank(),
-            "async-actor-pool",
-        )
+        pool = GmfActorPool(config.semi, config.ray, seed=config.train.seed)
+        lag = config.semi.gmf_delivery_lag
+        own = pool
+        if lag > 0:
+            own = ScheduledRefiner(pool, lag, config.ray.gmf_timeout_s, config.ray.gmf_queue_size)
+        return RankSharedRefiner(own), PseudoLabelBank(), "async-actor-pool"
     seed = config.train.seed + RANK_SEED_STRIDE * rank
     return InProcessRefiner(config.semi, seed=seed), PseudoLabelBank(), "sync-in-process"
 
@@ -177,6 +195,23 @@ def _restore_generator(refiner, extra: dict, rank: int, world: int) -> None:
     state = _rank_state(extra, GMF_GENERATORS, rank, world, "GMF generator states", lost)
     if state is not None:
         refiner.restore_generator(state)
+
+
+def _restore_labels(config: JobConfig, refiner, bank, extra: dict, rank: int, world: int) -> None:
+    """Give an asynchronous run the bank it had at the checkpoint and this rank the
+    scheduled refits it had not handed over yet: the labels of earlier steps that the
+    steps after the restore use."""
+    if not config.semi.gmf_async or bank is None:
+        return
+    if GMF_BANK in extra:
+        bank.restore(extra[GMF_BANK])
+    else:
+        log.warning("the checkpoint holds no GMF labels: the bank starts empty after the restore")
+    if config.semi.gmf_delivery_lag > 0:
+        lost = "refits in flight at the checkpoint are not handed over"
+        state = _rank_state(extra, GMF_PENDING, rank, world, "scheduled refits", lost)
+        if state is not None:
+            refiner.restore_pending(state)
 
 
 def _restore_rank_rng(extra: dict, rank: int, world: int) -> bool:
@@ -283,6 +318,8 @@ def train_worker(loop_config: dict) -> None:
         restored_digests["restored_gmf_generator_digest"] = generators_digest(
             gather_objects(refiner.generator_state())
         )
+    if checkpoint is not None:
+        _restore_labels(config, refiner, bank, extra, rank, world)
     sink = RayMetricsSink(rank=rank, run_name=config.run.name)
     totals = RankTotals()
     history: list[dict] = [dict(r) for r in extra.get("history", [])]
@@ -309,6 +346,11 @@ def train_worker(loop_config: dict) -> None:
             gather_objects(refiner.generator_state()) if hasattr(refiner, "generator_state") else []
         )
         rng_states = gather_objects(capture_rng_state())
+        labels = {}
+        if config.semi.gmf_async and bank is not None:
+            labels[GMF_BANK] = bank.state()  # every rank's bank holds every label
+            if config.semi.gmf_delivery_lag > 0:
+                labels[GMF_PENDING] = gather_objects(refiner.pending_state())
         summed = RankTotals()
         for row in gathered:
             summed = summed.add(RankTotals(**row["totals"]))
@@ -329,6 +371,7 @@ def train_worker(loop_config: dict) -> None:
             "teacher_identical": len(set(digests)) == 1,
             "bank_size": len(bank) if bank is not None else 0,
             "bank_identical": len({row["bank"] for row in gathered}) == 1,
+            "bank_digest": gathered[0]["bank"],
             "worker_nodes": [row["node"] for row in gathered],
             "gmf_mode": gmf_mode,
             "gmf_generator_digest": generators_digest(generators),
@@ -337,7 +380,7 @@ def train_worker(loop_config: dict) -> None:
             history.append({k: v for k, v in metrics.items() if not isinstance(v, list | dict)})
         # The data position is the step (PositionedDataset); the history rides along.
         stored = {"history": history, RANK_RNG_STATES: rng_states}
-        stored |= {GMF_GENERATORS: generators} if generators else {}
+        stored |= ({GMF_GENERATORS: generators} if generators else {}) | labels
         _report(state, config, metrics, history, is_rank0, stored, sink)
         last_reported = state.step
 

@@ -6,13 +6,15 @@ refined quads back from a :class:`PseudoLabelBank`. :class:`InProcessRefiner` co
 submit (the paper's synchronous behaviour); the Ray actor pool in
 ``omnipq.distributed.gmf_pool`` implements the same :class:`PseudoLabelRefiner` protocol and
 calls the same :func:`refine_request`. Everything crossing this boundary is numpy.
+:class:`ScheduledRefiner` wraps either and hands each refit over a fixed number of steps
+after it was asked for, so that when a label enters the bank does not depend on timing.
 """
 
 from __future__ import annotations
 
 import hashlib
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -105,8 +107,8 @@ class PseudoLabelRefiner(Protocol):
     """Where refinement requests go and results come back from."""
 
     def submit(self, requests: list[RefineRequest]) -> int:
-        """Queue requests (may compute them right away); returns how many were taken (the
-        rest were dropped: the queue was full)."""
+        """Queue requests (may compute them right away); returns how many were taken: the
+        first ones (the rest were dropped: the queue was full)."""
         ...
 
     def poll(self, timeout_s: float = 0.0) -> list[RefinedQuad]:
@@ -168,6 +170,151 @@ class InProcessRefiner:
         self._done = []
 
 
+RefitKey = tuple[int, str]  # (teacher step, scan id): the order refits are handed over in
+
+# How long ScheduledRefiner waits in one poll of its inner refiner for a refit that is due.
+SCHEDULED_POLL_S = 0.05
+
+
+def refit_key(item: RefineRequest | RefinedQuad) -> RefitKey:
+    return (item.teacher_step, item.scan_id)
+
+
+def refined_record(result: RefinedQuad) -> dict:
+    """``result`` as tensors and primitives, for a checkpoint read with ``weights_only``."""
+    return {
+        "scan_id": result.scan_id,
+        "teacher_step": int(result.teacher_step),
+        "quad": None if result.quad is None else torch.from_numpy(np.array(result.quad)),
+        "num_kept": int(result.num_kept),
+        "seconds": float(result.seconds),
+        "teacher_quad": torch.from_numpy(np.array(result.teacher_quad)),
+    }
+
+
+def refined_from_record(record: dict) -> RefinedQuad:
+    """The inverse of :func:`refined_record`."""
+    quad = record["quad"]
+    return RefinedQuad(
+        scan_id=str(record["scan_id"]),
+        teacher_step=int(record["teacher_step"]),
+        quad=None if quad is None else quad.numpy().astype(np.float32),
+        num_kept=int(record["num_kept"]),
+        seconds=float(record["seconds"]),
+        teacher_quad=record["teacher_quad"].numpy().astype(np.float32),
+    )
+
+
+class ScheduledRefiner:
+    """Hands each refit over exactly ``lag`` steps after the step that asked for it.
+
+    An asynchronous pool returns refits whenever its actors finish, so the step at which a
+    label enters the bank, and with it every later weight, depends on timing. This wrapper
+    holds the refits that come back early and, at their due step, waits (at most
+    ``timeout_s``) for the ones that are late: the bank then changes at the same steps in
+    every run, while the refits of the last ``lag`` steps still overlap with training.
+    Only a refit that never comes back (timed out, or failed on every actor it was tried
+    on) makes a run depend on timing; it is lost at its due step and counted. For the same
+    reason a submit that would overfill the inner refiner's queue first waits for room
+    (a full pool drops requests, and which ones depends on how many happened to be back).
+
+    :meth:`pending_state` and :meth:`restore_pending` carry the refits in flight across a
+    checkpoint, so a restored run hands over what the uninterrupted one would have.
+
+    Args:
+        inner: the refiner that computes (``GmfActorPool`` or ``InProcessRefiner``).
+        lag: steps from a request to its hand-over, >= 1 (``semi.gmf_delivery_lag``).
+        timeout_s: the longest wait for a due refit (the pool's ``ray.gmf_timeout_s``).
+        capacity: the inner refiner's queue size (``ray.gmf_queue_size``); None: unbounded.
+    """
+
+    def __init__(
+        self,
+        inner: PseudoLabelRefiner,
+        lag: int,
+        timeout_s: float,
+        capacity: int | None = None,
+    ):
+        if lag < 1:
+            raise ValueError(f"ScheduledRefiner needs a lag of at least 1 step, got {lag}")
+        self.inner = inner
+        self.lag = lag
+        self.timeout_s = timeout_s
+        self.capacity = capacity
+        self._expected: set[RefitKey] = set()  # taken by the inner refiner, not back yet
+        self._held: dict[RefitKey, RefinedQuad] = {}  # back, not yet due
+
+    def submit(self, requests: Sequence[RefineRequest]) -> int:
+        """Queue ``requests`` once the inner queue has room for them; returns how many were
+        taken (fewer only when more than ``capacity`` come at once)."""
+        if self.capacity is not None and requests:
+            room = max(0, self.capacity - len(requests))
+            self._wait_until(lambda: self.inner.queue_depth <= room)
+        taken = self.inner.submit(list(requests))
+        self._expected.update(refit_key(r) for r in requests[:taken])
+        return taken
+
+    def deliver(self, step: int) -> tuple[list[RefinedQuad], int]:
+        """The refits due at ``step`` (asked for at ``step - lag`` or before), in (teacher
+        step, scan) order, and how many due ones were lost (never came back)."""
+        due = {key for key in self._expected if key[0] + self.lag <= step}
+        lost = self._wait_for(due)
+        self._expected -= lost
+        keys = sorted(key for key in self._held if key[0] + self.lag <= step)
+        return [self._held.pop(key) for key in keys], len(lost)
+
+    def _wait_for(self, keys: set[RefitKey]) -> set[RefitKey]:
+        """Take in what the inner refiner has finished, waiting while any of ``keys`` is out;
+        returns the ones still out."""
+        self._wait_until(lambda: not keys & self._expected)
+        return keys & self._expected
+
+    def _wait_until(self, done: Callable[[], bool]) -> None:
+        """Take in what the inner refiner has finished, then go on polling it until
+        ``done()`` or ``timeout_s`` has passed."""
+        self._take(self.inner.poll(0.0))
+        deadline = time.monotonic() + self.timeout_s
+        while not done() and time.monotonic() < deadline:
+            wait = min(SCHEDULED_POLL_S, max(0.0, deadline - time.monotonic()))
+            self._take(self.inner.poll(wait))
+
+    def _take(self, results: Iterable[RefinedQuad]) -> None:
+        for result in results:
+            key = refit_key(result)
+            if key in self._expected:  # one declared lost and back late is left out
+                self._expected.discard(key)
+                self._held[key] = result
+
+    def pending_state(self) -> list[dict]:
+        """The refits taken and not yet handed over, as checkpoint records: waits for the
+        ones in flight, since an actor's work does not survive a restore but its result must
+        (one still out after ``timeout_s`` is left out, as its due step would lose it)."""
+        self._wait_for(set(self._expected))
+        return [refined_record(self._held[key]) for key in sorted(self._held)]
+
+    def restore_pending(self, records: Iterable[dict]) -> None:
+        """Hold the refits of a checkpoint's :meth:`pending_state` until they are due."""
+        for result in map(refined_from_record, records):
+            self._held[refit_key(result)] = result
+
+    @property
+    def queue_depth(self) -> int:
+        return self.inner.queue_depth
+
+    @property
+    def stats(self):
+        """The inner refiner's counters (the actor pool's ``GmfPoolStats``)."""
+        return getattr(self.inner, "stats", None)
+
+    def take_latencies(self) -> list[float]:
+        return self.inner.take_latencies()
+
+    def close(self) -> None:
+        self.inner.close()
+        self._expected.clear()
+        self._held.clear()
+
+
 class PseudoLabelBank:
     """The newest valid refined quad per scan.
 
@@ -201,6 +348,16 @@ class PseudoLabelBank:
 
     def __len__(self) -> int:
         return len(self._labels)
+
+    def state(self) -> list[dict]:
+        """Every label as a checkpoint record (scan order): in asynchronous mode the labels a
+        student uses come from earlier steps, so a restored run needs them back."""
+        return [refined_record(self._labels[scan_id]) for scan_id in sorted(self._labels)]
+
+    def restore(self, records: Iterable[dict]) -> None:
+        """Replace the labels with those of a checkpoint's :meth:`state`."""
+        self._labels = {}
+        self.update(map(refined_from_record, records))
 
     def digest(self) -> str:
         """A hash of which label (scan, teacher step) the bank holds for each scan."""

@@ -10,13 +10,14 @@ import argparse
 import json
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from omnipq.config import JobConfig, load_config, parse_overrides, uses_gmf
 from omnipq.monitoring.sink import MetricsSink, NullSink
-from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
+from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank, ScheduledRefiner
 from omnipq.training.checkpoint import (
     initialize_from_checkpoint,
     load_checkpoint,
@@ -32,12 +33,16 @@ from omnipq.training.state import (
     seed_everything,
     step_generator,
 )
-from omnipq.training.step import train_step
+from omnipq.training.step import SYNC_REFIT_TIMEOUT_S, train_step
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint.pt"
-GMF_GENERATOR = "gmf_generator"  # the checkpoint's ``extra`` key of the refits' RNG state
+# The checkpoint's ``extra`` keys of the GMF state: the refits' RNG state, the bank's labels
+# (asynchronous mode uses labels of earlier steps) and the scheduled refits not yet due.
+GMF_GENERATOR = "gmf_generator"
+GMF_BANK = "gmf_bank"
+GMF_PENDING = "gmf_pending"
 
 
 def _write_line(path: Path, record: dict) -> None:
@@ -75,10 +80,65 @@ def _evaluate(state: TrainState, data: LocalData, config: JobConfig) -> EvalResu
     return evaluate_model(model, data.val, config.model, config.eval, config.train.batch_size)
 
 
-def _build_refiner(config: JobConfig) -> tuple[InProcessRefiner | None, PseudoLabelBank | None]:
+@dataclass
+class LocalGmf:
+    """The GMF parts of a local run.
+
+    Fields:
+        refiner: what the step submits to: ``computer`` itself, or ``computer`` behind a
+            ``ScheduledRefiner`` (asynchronous mode with ``semi.gmf_delivery_lag`` > 0).
+        computer: the in-process refiner, whose generator state the checkpoint keeps.
+        bank: the latest label per scan.
+        asynchronous: ``semi.gmf_async``: the student uses labels of earlier steps, so the
+            bank is part of the checkpoint (a synchronous step uses its own refits only).
+    """
+
+    refiner: InProcessRefiner | ScheduledRefiner
+    computer: InProcessRefiner
+    bank: PseudoLabelBank
+    asynchronous: bool
+
+    def _keys(self) -> list[str]:
+        keys = [GMF_GENERATOR] + ([GMF_BANK] if self.asynchronous else [])
+        return keys + ([GMF_PENDING] if isinstance(self.refiner, ScheduledRefiner) else [])
+
+    def state(self) -> dict:
+        """The checkpoint's ``extra`` entries that make a resume refit and label exactly as
+        the uninterrupted run."""
+        out = {GMF_GENERATOR: self.computer.generator_state()}
+        if self.asynchronous:
+            out[GMF_BANK] = self.bank.state()
+        if isinstance(self.refiner, ScheduledRefiner):
+            out[GMF_PENDING] = self.refiner.pending_state()
+        return out
+
+    def restore(self, extra: dict, path: Path, step: int) -> None:
+        """Take back :meth:`state`; warns of what a checkpoint written before it lacks."""
+        missing = [key for key in self._keys() if key not in extra]
+        if GMF_GENERATOR in extra:
+            self.computer.restore_generator(extra[GMF_GENERATOR])
+        if GMF_BANK in extra:
+            self.bank.restore(extra[GMF_BANK])
+        if GMF_PENDING in extra and isinstance(self.refiner, ScheduledRefiner):
+            self.refiner.restore_pending(extra[GMF_PENDING])
+        if missing:
+            log.warning(
+                "%s holds no %s: the refits and pseudo-labels after step %d differ from an "
+                "uninterrupted run's",
+                path,
+                " or ".join(missing),
+                step,
+            )
+
+
+def _build_gmf(config: JobConfig) -> LocalGmf | None:
     if not uses_gmf(config.semi.method):
-        return None, None
-    return InProcessRefiner(config.semi, seed=config.train.seed), PseudoLabelBank()
+        return None
+    computer = InProcessRefiner(config.semi, seed=config.train.seed)
+    refiner: InProcessRefiner | ScheduledRefiner = computer
+    if config.semi.gmf_async and config.semi.gmf_delivery_lag > 0:
+        refiner = ScheduledRefiner(computer, config.semi.gmf_delivery_lag, SYNC_REFIT_TIMEOUT_S)
+    return LocalGmf(refiner, computer, PseudoLabelBank(), config.semi.gmf_async)
 
 
 def train_local(
@@ -115,21 +175,14 @@ def train_local(
 
     data = load_local_data(config, progress=progress)
     state = build_train_state(config, device)
-    refiner, bank = _build_refiner(config)
+    gmf = _build_gmf(config)
+    refiner, bank = (gmf.refiner, gmf.bank) if gmf is not None else (None, None)
     resumed_from = None
     if resume and checkpoint_path.exists():
         extra = load_checkpoint(checkpoint_path, state)
         resumed_from = state.step
-        if refiner is not None:
-            if GMF_GENERATOR in extra:
-                refiner.restore_generator(extra[GMF_GENERATOR])
-            else:  # a checkpoint written before the refit draws were stored
-                log.warning(
-                    "%s holds no GMF generator state: the refits after step %d draw other "
-                    "size quantiles than an uninterrupted run",
-                    checkpoint_path,
-                    state.step,
-                )
+        if gmf is not None:
+            gmf.restore(extra, checkpoint_path, state.step)
         dropped = _drop_lines_after(metrics_path, state.step)
         log.info(
             "resumed %s at step %d (%d log lines past it dropped)",
@@ -196,15 +249,15 @@ def train_local(
                         metrics_path, {"kind": "eval", "step": state.step, **result.as_dict()}
                     )
             if train.checkpoint_every > 0 and state.step % train.checkpoint_every == 0:
-                _checkpoint(checkpoint_path, state, sink, refiner)
+                _checkpoint(checkpoint_path, state, sink, gmf)
+        seconds = time.perf_counter() - started
+        _checkpoint(checkpoint_path, state, sink, gmf)  # before close: it holds the refits due
     finally:
         stream.close()
         if bar is not None:
             bar.close()
         if refiner is not None:
             refiner.close()
-    seconds = time.perf_counter() - started
-    _checkpoint(checkpoint_path, state, sink, refiner)
     steps_run = state.step - first_step
     scans_per_step = stream.batch_size + stream.num_unlabelled
     summary = {
@@ -237,14 +290,12 @@ def train_local(
     return summary
 
 
-def _checkpoint(
-    path: Path, state: TrainState, sink: MetricsSink, refiner: InProcessRefiner | None
-) -> None:
+def _checkpoint(path: Path, state: TrainState, sink: MetricsSink, gmf: LocalGmf | None) -> None:
     started = time.perf_counter()
     # The data position is the step (the stream is a function of it); stored for readers.
     extra: dict = {"data_step": state.step}
-    if refiner is not None:
-        extra[GMF_GENERATOR] = refiner.generator_state()
+    if gmf is not None:
+        extra |= gmf.state()
     save_checkpoint(path, state, extra=extra)
     sink.observe_checkpoint(time.perf_counter() - started)
 

@@ -12,8 +12,9 @@ Design choices (see the paper, Sec. III):
   teacher quad y_T by centre (Eq. 2) is pulled to its refit y_TR. Both are kept in
   the scan's own frame and moved by this step's T, so in asynchronous mode a
   refit from an older teacher step maps the same way (at most
-  ``semi.gmf_max_label_age`` steps older, when set). Synchronous mode uses this step's
-  refits only: an invalid one gives no pseudo-label.
+  ``semi.gmf_max_label_age`` steps older, when set); with ``semi.gmf_delivery_lag`` a
+  refit enters the bank at a fixed step after its request, not when it happens to be back.
+  Synchronous mode uses this step's refits only: an invalid one gives no pseudo-label.
 - ``semi.support_weight`` > 0 adds a term beyond the paper (omnipq.semi.support): on the
   unlabelled scans, final-head proposals that the student's own view of the scan leaves
   unsupported are trained towards "no wall".
@@ -26,7 +27,7 @@ import time
 import numpy as np
 import torch
 
-from omnipq.config import JobConfig, uses_gmf, uses_qmt
+from omnipq.config import JobConfig, SemiConfig, uses_gmf, uses_qmt
 from omnipq.data.batch import Batch
 from omnipq.geometry.transforms import (
     SceneTransform,
@@ -44,7 +45,13 @@ from omnipq.semi.qmt import (
     quad_distance,
     sigmoid_rampup,
 )
-from omnipq.semi.refiner import PseudoLabelBank, PseudoLabelRefiner, RefinedQuad, RefineRequest
+from omnipq.semi.refiner import (
+    PseudoLabelBank,
+    PseudoLabelRefiner,
+    RefinedQuad,
+    RefineRequest,
+    ScheduledRefiner,
+)
 from omnipq.semi.support import quad_point_coverage, unsupported_score_loss
 from omnipq.training.records import StepInputs, StepMetrics
 from omnipq.training.state import TrainState
@@ -106,19 +113,29 @@ def request_refits(
 
 
 def collect_refits(
-    refiner: PseudoLabelRefiner, requests: list[RefineRequest], asynchronous: bool
+    refiner: PseudoLabelRefiner | ScheduledRefiner,
+    requests: list[RefineRequest],
+    step: int,
+    semi: SemiConfig,
 ) -> tuple[list[RefinedQuad], int]:
-    """Submit and poll. Returns (every result that came back, how many of ``requests`` will
-    give no pseudo-label).
+    """Submit, and take the refits this step hands to the bank. Returns (those refits, how
+    many requests will give no pseudo-label).
 
     Synchronous mode waits (up to SYNC_REFIT_TIMEOUT_S) for this step's own refits: the
-    ones that did not come back are missed. Asynchronous mode takes whatever is ready now,
-    from this or earlier steps; its misses are the requests the full queue dropped (the
-    pool counts the ones that time out later, ``GmfPoolStats.timed_out``).
+    ones that did not come back are missed. Asynchronous mode with a schedule
+    (``semi.gmf_delivery_lag`` > 0: a ``ScheduledRefiner``) takes the refits due at this
+    step; its misses are the requests the full queue dropped and the due refits that never
+    came back. Without a schedule it takes whatever is ready now, from this or earlier
+    steps; its misses are the dropped requests (the pool counts the ones that time out
+    later, ``GmfPoolStats.timed_out``).
     """
     taken = refiner.submit(requests) if requests else 0
-    if asynchronous:
-        return list(refiner.poll(0.0)), len(requests) - taken
+    dropped = len(requests) - taken
+    if semi.gmf_async and semi.gmf_delivery_lag > 0:
+        results, lost = refiner.deliver(step)
+        return results, dropped + lost
+    if semi.gmf_async:
+        return list(refiner.poll(0.0)), dropped
     waiting = {(r.scan_id, r.teacher_step) for r in requests}
     results: list[RefinedQuad] = []
     deadline = time.monotonic() + SYNC_REFIT_TIMEOUT_S
@@ -193,7 +210,7 @@ def train_step(
     state: TrainState,
     inputs: StepInputs,
     config: JobConfig,
-    refiner: PseudoLabelRefiner | None,
+    refiner: PseudoLabelRefiner | ScheduledRefiner | None,
     bank: PseudoLabelBank | None,
     rng: np.random.Generator,
 ) -> StepMetrics:
@@ -254,7 +271,7 @@ def train_step(
             requests = request_refits(
                 teacher_raw, teacher_view, state.step, semi.gmf_min_score, rng, semi.gmf_pick
             )
-            results, missed = collect_refits(refiner, requests, semi.gmf_async)
+            results, missed = collect_refits(refiner, requests, state.step, semi)
             bank.update(results)
             requested = len(requests)
             accepted = sum(r.quad is not None for r in results)
