@@ -54,8 +54,8 @@ RANK_SEED_STRIDE = 7919  # per-rank offset of the step generator's seed
 # The checkpoint's ``extra`` key of the synchronous refiners' RNG states, one per rank.
 GMF_GENERATORS = "gmf_generators"
 RANK_RNG_STATES = "rank_rng_states"  # each rank's global python/numpy/torch generators
-# Asynchronous GMF: the bank's labels (the same on every rank) and, with a delivery schedule,
-# each rank's refits taken and not yet handed over.
+# GMF, one entry per rank: the bank's labels and, with a delivery schedule, the refits taken
+# and not yet handed over.
 GMF_BANK = "gmf_bank"
 GMF_PENDING = "gmf_pending"
 
@@ -198,16 +198,15 @@ def _restore_generator(refiner, extra: dict, rank: int, world: int) -> None:
 
 
 def _restore_labels(config: JobConfig, refiner, bank, extra: dict, rank: int, world: int) -> None:
-    """Give an asynchronous run the bank it had at the checkpoint and this rank the
-    scheduled refits it had not handed over yet: the labels of earlier steps that the
-    steps after the restore use."""
-    if not config.semi.gmf_async or bank is None:
+    """Give this rank of a GMF run the bank it had at the checkpoint (the labels of earlier
+    steps that an asynchronous step uses) and the scheduled refits it had not handed over."""
+    if bank is None:
         return
-    if GMF_BANK in extra:
-        bank.restore(extra[GMF_BANK])
-    else:
-        log.warning("the checkpoint holds no GMF labels: the bank starts empty after the restore")
-    if config.semi.gmf_delivery_lag > 0:
+    lost = "steps after the restore start from an empty bank"
+    state = _rank_state(extra, GMF_BANK, rank, world, "GMF label banks", lost)
+    if state is not None:
+        bank.restore(state)
+    if config.semi.gmf_async and config.semi.gmf_delivery_lag > 0:
         lost = "refits in flight at the checkpoint are not handed over"
         state = _rank_state(extra, GMF_PENDING, rank, world, "scheduled refits", lost)
         if state is not None:
@@ -347,9 +346,10 @@ def train_worker(loop_config: dict) -> None:
         )
         rng_states = gather_objects(capture_rng_state())
         labels = {}
-        if config.semi.gmf_async and bank is not None:
-            labels[GMF_BANK] = bank.state()  # every rank's bank holds every label
-            if config.semi.gmf_delivery_lag > 0:
+        if bank is not None:
+            # Asynchronous: every rank's bank holds every label; synchronous: its own.
+            labels[GMF_BANK] = gather_objects(bank.state())
+            if config.semi.gmf_async and config.semi.gmf_delivery_lag > 0:
                 labels[GMF_PENDING] = gather_objects(refiner.pending_state())
         summed = RankTotals()
         for row in gathered:

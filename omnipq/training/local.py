@@ -88,26 +88,23 @@ class LocalGmf:
         refiner: what the step submits to: ``computer`` itself, or ``computer`` behind a
             ``ScheduledRefiner`` (asynchronous mode with ``semi.gmf_delivery_lag`` > 0).
         computer: the in-process refiner, whose generator state the checkpoint keeps.
-        bank: the latest label per scan.
-        asynchronous: ``semi.gmf_async``: the student uses labels of earlier steps, so the
-            bank is part of the checkpoint (a synchronous step uses its own refits only).
+        bank: the latest label per scan (an asynchronous step uses labels of earlier steps;
+            a synchronous one its own only, but its bank is kept all the same, so that a
+            resumed run's state is the uninterrupted one's).
     """
 
     refiner: InProcessRefiner | ScheduledRefiner
     computer: InProcessRefiner
     bank: PseudoLabelBank
-    asynchronous: bool
 
     def _keys(self) -> list[str]:
-        keys = [GMF_GENERATOR] + ([GMF_BANK] if self.asynchronous else [])
+        keys = [GMF_GENERATOR, GMF_BANK]
         return keys + ([GMF_PENDING] if isinstance(self.refiner, ScheduledRefiner) else [])
 
     def state(self) -> dict:
         """The checkpoint's ``extra`` entries that make a resume refit and label exactly as
         the uninterrupted run."""
-        out = {GMF_GENERATOR: self.computer.generator_state()}
-        if self.asynchronous:
-            out[GMF_BANK] = self.bank.state()
+        out = {GMF_GENERATOR: self.computer.generator_state(), GMF_BANK: self.bank.state()}
         if isinstance(self.refiner, ScheduledRefiner):
             out[GMF_PENDING] = self.refiner.pending_state()
         return out
@@ -138,7 +135,7 @@ def _build_gmf(config: JobConfig) -> LocalGmf | None:
     refiner: InProcessRefiner | ScheduledRefiner = computer
     if config.semi.gmf_async and config.semi.gmf_delivery_lag > 0:
         refiner = ScheduledRefiner(computer, config.semi.gmf_delivery_lag, SYNC_REFIT_TIMEOUT_S)
-    return LocalGmf(refiner, computer, PseudoLabelBank(), config.semi.gmf_async)
+    return LocalGmf(refiner, computer, PseudoLabelBank())
 
 
 def train_local(
