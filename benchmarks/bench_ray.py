@@ -352,12 +352,12 @@ def bench_train(config) -> list[tuple[str, float, float]]:
 
 
 def bench_schedule(config, repeats: int) -> list[tuple[str, float, float]]:
-    """Steps/s of the smoke job's 2 workers (data wait included) with asynchronous refits,
-    scheduled (lag 2, the default) and unscheduled (lag 0), alternated ``repeats`` times;
-    also the lag 1 the step waits at most one step of refits for."""
+    """Steps/s per worker of the smoke job's 2 workers (data wait included) with
+    asynchronous refits, as they come back (lag 0) and scheduled (lag 2, the default),
+    alternated ``repeats`` times."""
     from omnipq.distributed.trainer import run_training
 
-    rates: dict[int, list[float]] = {0: [], 2: [], 1: []}
+    rates: dict[int, list[float]] = {0: [], 2: []}
     for repeat in range(repeats):
         for lag, out in rates.items():
             c = replace(
@@ -369,10 +369,7 @@ def bench_schedule(config, repeats: int) -> list[tuple[str, float, float]]:
             out.append(totals["steps"] / (totals["step_s"] + totals["data_wait_s"]))
     return paired_median_rows(
         ("QMT + GMF steps/s per worker, 2 workers, refits as they come back (lag 0)", rates[0]),
-        [
-            (f"QMT + GMF steps/s per worker, 2 workers, scheduled (lag {lag})", rates[lag])
-            for lag in (2, 1)
-        ],
+        [("QMT + GMF steps/s per worker, 2 workers, scheduled (lag 2)", rates[2])],
     )
 
 

@@ -124,6 +124,7 @@ SECTIONS = [
     ("ray_reader_ab", "Ray Data: the visits reader against the former reader (A/B, same run)"),
     ("ray_train", "Ray Train scaling and the GMF pool: full mode (20 steps), quiet machine"),
     ("ray_split", "Ray Data: direct read, in visit order, through streaming_split (diagnostic)"),
+    ("ray_schedule", "GMF delivery schedule: what waiting for the refits costs"),
     ("ray_notes", "Ray service: what changed"),
     ("synth", "Synthetic generator speed and statistics"),
     ("fps", "Farthest point sampling (preprocessing)"),
