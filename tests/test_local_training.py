@@ -20,6 +20,7 @@ from test_train_step import box_room, tiny_config  # noqa: E402
 from omnipq.config import EvalConfig, JobConfig, config_to_dict, load_config, parse_overrides
 from omnipq.data.store import read_folder, write_scan
 from omnipq.evaluation.predictions import read_predictions, score_predictions
+from omnipq.semi.refiner import BANK_CHECKPOINT_KEY
 from omnipq.training.checkpoint import load_model_for_inference
 from omnipq.training.data import StepInputStream, load_local_data, split_labelled
 from omnipq.training.local import run_train, train_local
@@ -167,7 +168,7 @@ def read_lines(config: JobConfig) -> list[dict]:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["qmt", "qmt_gmf", "qmt_gmf_scheduled"])
-def test_resume_is_an_exact_continuation(dataset, tmp_path, method):
+def test_resume_is_an_exact_continuation(dataset, tmp_path, method, caplog):
     # eval_every=2 puts an eval line at the checkpoint's step and one after it.
     straight = resume_job(dataset, tmp_path / "a", method)
     summary = train_local(straight, resume=False, progress=False)
@@ -187,7 +188,15 @@ def test_resume_is_an_exact_continuation(dataset, tmp_path, method):
     kept = (split.run_dir / "checkpoint.pt").read_bytes()
     train_local(split, resume=True, progress=False, max_steps_this_run=2)
     (split.run_dir / "checkpoint.pt").write_bytes(kept)
+    if method == "qmt_gmf":
+        # A synchronous step reads only its own refits: a checkpoint without the bank (as
+        # written before banks were kept) resumes exactly all the same, without a warning.
+        payload = torch.load(split.run_dir / "checkpoint.pt", weights_only=True)
+        del payload["extra"][BANK_CHECKPOINT_KEY]
+        torch.save(payload, split.run_dir / "checkpoint.pt")
+    caplog.clear()
     second = train_local(split, resume=True, progress=False)
+    assert not [r for r in caplog.records if "holds no" in r.getMessage()]
     assert second["resumed_from"] == 3 and second["steps"] == 6
 
     # The log of the resumed run is the uninterrupted run's: no step twice, none missing.

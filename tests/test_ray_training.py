@@ -163,6 +163,18 @@ def test_a_rerun_repeats_the_run_bit_for_bit(steady, workdir):
     assert summary.metrics["bank_size"] > 0 and summary.gmf_mode == GMF_MODES[mode]
 
 
+def registered_checkpoints(snapshot: Path) -> list:
+    """The checkpoints Train's controller has registered in its snapshot file, [] if none.
+
+    The controller rewrites the file in place, not atomically: a read can catch it empty or
+    half written, which is not yet a registration (the next poll reads it whole).
+    """
+    try:
+        return json.loads(snapshot.read_text())["checkpoint_results"]
+    except (FileNotFoundError, json.JSONDecodeError):
+        return []
+
+
 def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, steady):
     from omnipq.distributed import trainer
 
@@ -189,7 +201,7 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, stea
     deadline = time.monotonic() + 400
     registered = False
     while time.monotonic() < deadline:
-        registered = snapshot.is_file() and json.loads(snapshot.read_text())["checkpoint_results"]
+        registered = bool(registered_checkpoints(snapshot))
         if registered and ray.get(ledger.max_step.remote()) >= 4:
             break
         time.sleep(0.2)

@@ -45,6 +45,7 @@ from omnipq.distributed.sync import (
     module_digest,
     synchronize_teacher_buffers,
 )
+from omnipq.semi.refiner import BANK_CHECKPOINT_KEY, PENDING_CHECKPOINT_KEY
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +55,8 @@ RANK_SEED_STRIDE = 7919  # per-rank offset of the step generator's seed
 # The checkpoint's ``extra`` key of the synchronous refiners' RNG states, one per rank.
 GMF_GENERATORS = "gmf_generators"
 RANK_RNG_STATES = "rank_rng_states"  # each rank's global python/numpy/torch generators
-# GMF, one entry per rank: the bank's labels and, with a delivery schedule, the refits taken
-# and not yet handed over.
-GMF_BANK = "gmf_bank"
-GMF_PENDING = "gmf_pending"
+# GMF's label state has one entry per rank under omnipq.semi.refiner's checkpoint keys: the
+# bank's labels and, with a delivery schedule, the refits taken and not yet handed over.
 
 
 # ---------------------------------------------------------------- worker side
@@ -202,13 +201,19 @@ def _restore_labels(config: JobConfig, refiner, bank, extra: dict, rank: int, wo
     steps that an asynchronous step uses) and the scheduled refits it had not handed over."""
     if bank is None:
         return
-    lost = "steps after the restore start from an empty bank"
-    state = _rank_state(extra, GMF_BANK, rank, world, "GMF label banks", lost)
+    if config.semi.gmf_async:
+        lost = "steps after the restore start from an empty bank"
+        state = _rank_state(extra, BANK_CHECKPOINT_KEY, rank, world, "GMF label banks", lost)
+    else:
+        # A synchronous step reads only the labels it refitted itself: a checkpoint written
+        # before banks were kept resumes exactly all the same, and is not warned about.
+        states = extra.get(BANK_CHECKPOINT_KEY)
+        state = states[rank] if states is not None and len(states) == world else None
     if state is not None:
         bank.restore(state)
     if config.semi.gmf_async and config.semi.gmf_delivery_lag > 0:
         lost = "refits in flight at the checkpoint are not handed over"
-        state = _rank_state(extra, GMF_PENDING, rank, world, "scheduled refits", lost)
+        state = _rank_state(extra, PENDING_CHECKPOINT_KEY, rank, world, "scheduled refits", lost)
         if state is not None:
             refiner.restore_pending(state)
 
@@ -348,9 +353,9 @@ def train_worker(loop_config: dict) -> None:
         labels = {}
         if bank is not None:
             # Asynchronous: every rank's bank holds every label; synchronous: its own.
-            labels[GMF_BANK] = gather_objects(bank.state())
+            labels[BANK_CHECKPOINT_KEY] = gather_objects(bank.state())
             if config.semi.gmf_async and config.semi.gmf_delivery_lag > 0:
-                labels[GMF_PENDING] = gather_objects(refiner.pending_state())
+                labels[PENDING_CHECKPOINT_KEY] = gather_objects(refiner.pending_state())
         summed = RankTotals()
         for row in gathered:
             summed = summed.add(RankTotals(**row["totals"]))

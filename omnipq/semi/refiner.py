@@ -172,6 +172,11 @@ class InProcessRefiner:
 
 RefitKey = tuple[int, str]  # (teacher step, scan id): the order refits are handed over in
 
+# The checkpoint keys of GMF's label state, in the local mode and (one entry per rank) in Ray:
+# PseudoLabelBank.state() and ScheduledRefiner.pending_state().
+BANK_CHECKPOINT_KEY = "gmf_bank"
+PENDING_CHECKPOINT_KEY = "gmf_pending"
+
 # How long ScheduledRefiner waits in one poll of its inner refiner for a refit that is due.
 SCHEDULED_POLL_S = 0.05
 

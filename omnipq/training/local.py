@@ -17,7 +17,13 @@ import torch
 
 from omnipq.config import JobConfig, load_config, parse_overrides, uses_gmf
 from omnipq.monitoring.sink import MetricsSink, NullSink
-from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank, ScheduledRefiner
+from omnipq.semi.refiner import (
+    BANK_CHECKPOINT_KEY,
+    PENDING_CHECKPOINT_KEY,
+    InProcessRefiner,
+    PseudoLabelBank,
+    ScheduledRefiner,
+)
 from omnipq.training.checkpoint import (
     initialize_from_checkpoint,
     load_checkpoint,
@@ -38,11 +44,9 @@ from omnipq.training.step import SYNC_REFIT_TIMEOUT_S, train_step
 log = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint.pt"
-# The checkpoint's ``extra`` keys of the GMF state: the refits' RNG state, the bank's labels
-# (asynchronous mode uses labels of earlier steps) and the scheduled refits not yet due.
+# The checkpoint's ``extra`` key of the in-process refits' RNG state (the bank's labels and
+# the scheduled refits not yet due have theirs in omnipq.semi.refiner).
 GMF_GENERATOR = "gmf_generator"
-GMF_BANK = "gmf_bank"
-GMF_PENDING = "gmf_pending"
 
 
 def _write_line(path: Path, record: dict) -> None:
@@ -96,28 +100,36 @@ class LocalGmf:
     refiner: InProcessRefiner | ScheduledRefiner
     computer: InProcessRefiner
     bank: PseudoLabelBank
+    asynchronous: bool
 
-    def _keys(self) -> list[str]:
-        keys = [GMF_GENERATOR, GMF_BANK]
-        return keys + ([GMF_PENDING] if isinstance(self.refiner, ScheduledRefiner) else [])
+    def _needed_keys(self) -> list[str]:
+        """The keys without which a resume differs from the uninterrupted run: a synchronous
+        step reads only the labels it refitted itself, so its bank is kept but not needed."""
+        keys = [GMF_GENERATOR] + ([BANK_CHECKPOINT_KEY] if self.asynchronous else [])
+        if isinstance(self.refiner, ScheduledRefiner):
+            keys.append(PENDING_CHECKPOINT_KEY)
+        return keys
 
     def state(self) -> dict:
         """The checkpoint's ``extra`` entries that make a resume refit and label exactly as
         the uninterrupted run."""
-        out = {GMF_GENERATOR: self.computer.generator_state(), GMF_BANK: self.bank.state()}
+        out = {
+            GMF_GENERATOR: self.computer.generator_state(),
+            BANK_CHECKPOINT_KEY: self.bank.state(),
+        }
         if isinstance(self.refiner, ScheduledRefiner):
-            out[GMF_PENDING] = self.refiner.pending_state()
+            out[PENDING_CHECKPOINT_KEY] = self.refiner.pending_state()
         return out
 
     def restore(self, extra: dict, path: Path, step: int) -> None:
         """Take back :meth:`state`; warns of what a checkpoint written before it lacks."""
-        missing = [key for key in self._keys() if key not in extra]
+        missing = [key for key in self._needed_keys() if key not in extra]
         if GMF_GENERATOR in extra:
             self.computer.restore_generator(extra[GMF_GENERATOR])
-        if GMF_BANK in extra:
-            self.bank.restore(extra[GMF_BANK])
-        if GMF_PENDING in extra and isinstance(self.refiner, ScheduledRefiner):
-            self.refiner.restore_pending(extra[GMF_PENDING])
+        if BANK_CHECKPOINT_KEY in extra:
+            self.bank.restore(extra[BANK_CHECKPOINT_KEY])
+        if PENDING_CHECKPOINT_KEY in extra and isinstance(self.refiner, ScheduledRefiner):
+            self.refiner.restore_pending(extra[PENDING_CHECKPOINT_KEY])
         if missing:
             log.warning(
                 "%s holds no %s: the refits and pseudo-labels after step %d differ from an "
@@ -135,7 +147,7 @@ def _build_gmf(config: JobConfig) -> LocalGmf | None:
     refiner: InProcessRefiner | ScheduledRefiner = computer
     if config.semi.gmf_async and config.semi.gmf_delivery_lag > 0:
         refiner = ScheduledRefiner(computer, config.semi.gmf_delivery_lag, SYNC_REFIT_TIMEOUT_S)
-    return LocalGmf(refiner, computer, PseudoLabelBank())
+    return LocalGmf(refiner, computer, PseudoLabelBank(), config.semi.gmf_async)
 
 
 def train_local(
