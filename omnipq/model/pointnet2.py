@@ -119,13 +119,20 @@ def _squared_distances_exact(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def gather_points(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """Pick rows per scan.  (B, N, C), (B, ...) long -> (B, ..., C). Differentiable in features."""
+    """Pick rows per scan.  (B, N, C), (B, ...) long -> (B, ..., C). Differentiable in features.
+
+    ``index_select``, not ``flat[index]``: on the CPU the backward of advanced indexing adds
+    the gradients of repeated rows with atomic float adds across threads, so with more than
+    one torch thread its last bits change from run to run; ``index_select``'s backward adds
+    them in index order (bit for bit the one-thread result either way) and is faster
+    (``benchmarks/bench_gather.py``).
+    """
     batch, num_points, channels = features.shape
     offset = (torch.arange(batch, device=idx.device) * num_points).view(
         batch, *([1] * (idx.dim() - 1))
     )
     flat = features.reshape(batch * num_points, channels)
-    return flat[(idx + offset).reshape(-1)].view(*idx.shape, channels)
+    return torch.index_select(flat, 0, (idx + offset).reshape(-1)).view(*idx.shape, channels)
 
 
 def three_nn_interpolate(
