@@ -117,6 +117,7 @@ SECTIONS = [
     ("refine_tuning", "Test-time refit: how its settings were chosen"),
     ("recipes", "Supervised recipe trials: corner loss and quality score target"),
     ("model", "Model: inference, FLOPs, FPS and ball query, training throughput"),
+    ("gather", "Row gathers: index_select against advanced indexing (speed, repeatability)"),
     ("train_step", "Train step by method (local mode)"),
     ("gmf", "Gamma Mixture Filtering: batched fit vs per-quad scipy"),
     ("ray", "Ray service: Data streaming, DDP scaling, GMF pool"),

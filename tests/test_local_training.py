@@ -155,10 +155,9 @@ def resume_job(dataset, tmp_path: Path, method: str) -> JobConfig:
     config = job(dataset, tmp_path, "qmt_gmf" if scheduled else method, eval_every=2)
     semi = replace(config.semi, gmf_min_score=0.0)
     if scheduled:
+        # Batches of three scans on the machine's threads: the batch that made advanced
+        # indexing's backward (the former gather_points) round by thread timing.
         semi = replace(semi, gmf_async=True, gmf_delivery_lag=1, unlabelled_per_batch=1)
-        # One torch thread: with two, batches of three scans repeat only up to the last bits
-        # (2 of 16 runs differed at step 1, with or without a schedule; 0 of 16 with one).
-        config = replace(config, train=replace(config.train, num_threads=1))
     return replace(config, semi=semi)
 
 
