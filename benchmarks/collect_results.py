@@ -118,6 +118,10 @@ SECTIONS = [
     ("recipes", "Supervised recipe trials: corner loss and quality score target"),
     ("model", "Model: inference, FLOPs, FPS and ball query, training throughput"),
     ("gather", "Row gathers: index_select against advanced indexing (speed, repeatability)"),
+    (
+        "gather_loaded",
+        "Row gathers: the same run beside two trainings (the load shifts the threads)",
+    ),
     ("train_step", "Train step by method (local mode)"),
     ("gmf", "Gamma Mixture Filtering: batched fit vs per-quad scipy"),
     ("ray", "Ray service: Data streaming, DDP scaling, GMF pool"),

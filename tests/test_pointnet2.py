@@ -136,15 +136,15 @@ def test_gather_points_values_and_gradient():
 
 
 def test_gather_points_gradient_repeats_bit_for_bit_on_two_threads():
-    """A grouping-sized gather (every row picked ~16 times) backpropagated on two threads:
-    the same bits on every repeat and the one-thread bits, within float32 rounding of the
-    float64 sum. Three scans, so that the threads' halves of the rows share the middle scan.
-    (Advanced indexing's backward failed the first: its atomic adds order the repeated
-    rows' gradients by thread timing. With two scans each thread had a scan to itself.)"""
+    """A grouping-sized gather of one scan (every row picked ~16 times) backpropagated on two
+    threads: the same bits on every repeat and the one-thread bits, within float32 rounding
+    of the float64 sum. One scan, so that both threads add into every row at once: advanced
+    indexing's backward (the former gather) failed here every time, on an idle machine too,
+    its atomic adds ordering the repeated rows' gradients by thread timing."""
     rng = np.random.default_rng(8)
-    feats = torch.tensor(rng.normal(size=(3, 1024, 64)), dtype=torch.float32, requires_grad=True)
-    idx = torch.from_numpy(rng.integers(0, 1024, size=(3, 256, 64)))
-    weight = torch.from_numpy(rng.normal(size=(3, 256, 64, 64)).astype(np.float32))
+    feats = torch.tensor(rng.normal(size=(1, 1024, 64)), dtype=torch.float32, requires_grad=True)
+    idx = torch.from_numpy(rng.integers(0, 1024, size=(1, 256, 64)))
+    weight = torch.from_numpy(rng.normal(size=(1, 256, 64, 64)).astype(np.float32))
 
     def gradient(threads: int) -> torch.Tensor:
         before = torch.get_num_threads()
@@ -159,11 +159,9 @@ def test_gather_points_gradient_repeats_bit_for_bit_on_two_threads():
     one_thread = gradient(1)
     for _ in range(10):
         torch.testing.assert_close(gradient(2), one_thread, rtol=0, atol=0)
-    expected = np.zeros((3, 1024, 64))
-    for b in range(3):
-        rows = weight[b].double().numpy().reshape(-1, 64)
-        np.add.at(expected[b], idx[b].reshape(-1).numpy(), rows)
-    np.testing.assert_allclose(one_thread.numpy(), expected, rtol=1e-5, atol=1e-5)
+    expected = np.zeros((1024, 64))
+    np.add.at(expected, idx.reshape(-1).numpy(), weight.double().numpy().reshape(-1, 64))
+    np.testing.assert_allclose(one_thread[0].numpy(), expected, rtol=1e-5, atol=1e-5)
 
 
 def test_three_nn_interpolate_matches_numpy_reference_and_permutation():
