@@ -123,8 +123,9 @@ def gather_points(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
     ``index_select``, not ``flat[index]``: on the CPU the backward of advanced indexing adds
     the gradients of repeated rows with atomic float adds across threads, so with more than
-    one torch thread its last bits change from run to run; ``index_select``'s backward adds
-    them in index order (bit for bit the one-thread result either way) and is faster
+    one torch thread its last bits can change from run to run (whenever two threads add
+    into the same rows at once); ``index_select``'s backward adds them in index order, bit
+    for bit the one-thread result, and the gather itself is faster
     (``benchmarks/bench_gather.py``).
     """
     batch, num_points, channels = features.shape
