@@ -7,7 +7,10 @@ box rooms, two labelled, batches of two labelled scans), with the GMF delivery l
 unlabelled scans per step and the torch threads given on the command line:
 
     .venv/bin/python benchmarks/local_repeats.py --runs 16 --lag 0 --unlabelled 1 --threads 2
-    MKL_DYNAMIC=FALSE .venv/bin/python benchmarks/local_repeats.py --runs 16 --threads 2
+
+With two threads and three scans a step, runs differed in the last bits on a loaded machine
+until ``gather_points`` moved from advanced indexing to ``index_select``
+(``benchmarks/bench_gather.py``).
 """
 
 from __future__ import annotations
@@ -21,11 +24,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
-from test_local_training import read_lines, resume_job, write_rooms  # noqa: E402
+from test_local_training import TIMING_KEYS, read_lines, resume_job, write_rooms  # noqa: E402
 
 from omnipq.training.local import train_local  # noqa: E402
-
-TIMING = {"step_seconds", "data_seconds", "seconds"}
 
 
 def main() -> int:
@@ -56,7 +57,7 @@ def main() -> int:
     for run in runs[1:]:
         changed_lines = 0
         for first, line in zip(runs[0], run, strict=True):
-            changed = sorted(k for k in first if k not in TIMING and first[k] != line.get(k))
+            changed = sorted(k for k in first if k not in TIMING_KEYS and first[k] != line.get(k))
             if changed:
                 changed_lines += 1
                 print(f"step {first['step']} ({first['kind']}): {changed}")

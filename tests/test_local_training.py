@@ -161,6 +161,10 @@ def resume_job(dataset, tmp_path: Path, method: str) -> JobConfig:
     return replace(config, semi=semi)
 
 
+# The log keys that hold wall times: the only ones two runs of one job may differ in.
+TIMING_KEYS = {"step_seconds", "data_seconds", "seconds"}
+
+
 def read_lines(config: JobConfig) -> list[dict]:
     return [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
 
@@ -199,9 +203,8 @@ def test_resume_is_an_exact_continuation(dataset, tmp_path, method, caplog):
     assert second["resumed_from"] == 3 and second["steps"] == 6
 
     # The log of the resumed run is the uninterrupted run's: no step twice, none missing.
-    strip = {"step_seconds", "data_seconds", "seconds"}
-    assert [{k: v for k, v in x.items() if k not in strip} for x in read_lines(split)] == [
-        {k: v for k, v in x.items() if k not in strip} for x in read_lines(straight)
+    assert [{k: v for k, v in x.items() if k not in TIMING_KEYS} for x in read_lines(split)] == [
+        {k: v for k, v in x.items() if k not in TIMING_KEYS} for x in read_lines(straight)
     ]
 
     def final(config):

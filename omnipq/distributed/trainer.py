@@ -171,11 +171,14 @@ def generators_digest(states: list) -> str:
     return digest.hexdigest()
 
 
-def _rank_state(extra: dict, key: str, rank: int, world: int, what: str, lost: str):
-    """This rank's entry of the per-rank list ``extra[key]`` a checkpoint holds; None (and a
-    warning that the steps after the restore ``lost``) when it holds none for this world."""
+def _rank_state(extra: dict, key: str, rank: int, world: int, what: str, lost: str | None):
+    """This rank's entry of the per-rank list ``extra[key]`` a checkpoint holds; None when it
+    holds none for this world, with a warning that the steps after the restore ``lost``
+    (none when ``lost`` is None: the state is kept but a resume does not need it)."""
     states = extra.get(key)
     if states is None or len(states) != world:
+        if lost is None:
+            return None
         log.warning(
             "the checkpoint holds %s %s for %d ranks: the %s than an uninterrupted run",
             "no" if states is None else len(states),
@@ -201,14 +204,10 @@ def _restore_labels(config: JobConfig, refiner, bank, extra: dict, rank: int, wo
     steps that an asynchronous step uses) and the scheduled refits it had not handed over."""
     if bank is None:
         return
-    if config.semi.gmf_async:
-        lost = "steps after the restore start from an empty bank"
-        state = _rank_state(extra, BANK_CHECKPOINT_KEY, rank, world, "GMF label banks", lost)
-    else:
-        # A synchronous step reads only the labels it refitted itself: a checkpoint written
-        # before banks were kept resumes exactly all the same, and is not warned about.
-        states = extra.get(BANK_CHECKPOINT_KEY)
-        state = states[rank] if states is not None and len(states) == world else None
+    # A synchronous step reads only the labels it refitted itself: a checkpoint written
+    # before banks were kept resumes exactly all the same, and is not warned about.
+    lost = "steps after the restore start from an empty bank" if config.semi.gmf_async else None
+    state = _rank_state(extra, BANK_CHECKPOINT_KEY, rank, world, "GMF label banks", lost)
     if state is not None:
         bank.restore(state)
     if config.semi.gmf_async and config.semi.gmf_delivery_lag > 0:
