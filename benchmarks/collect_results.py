@@ -124,6 +124,7 @@ SECTIONS = [
     ),
     ("train_step", "Train step by method (local mode)"),
     ("gmf", "Gamma Mixture Filtering: batched fit vs per-quad scipy"),
+    ("refits", "GMF refits of one training step: one by one vs one batched fit"),
     ("ray", "Ray service: Data streaming, DDP scaling, GMF pool"),
     ("ray_data", "Ray Data vs the local loop: the full pool (32 scans, 5 pairs)"),
     ("ray_reader_ab", "Ray Data: the visits reader against the former reader (A/B, same run)"),

@@ -34,6 +34,7 @@ from omnipq.semi.refiner import (
     RefinedQuad,
     RefineRequest,
     refine_request,
+    refine_requests,
     request_generator,
 )
 
@@ -465,6 +466,37 @@ def test_refiner_protocol_and_bank():
     assert other.digest() == bank.digest() != before
     assert bank.lookup("scan_a", min_teacher_step=25) is None
     assert len(bank) == 1 and "scan_a" in bank
+
+
+@pytest.mark.parametrize("refit_steps", [1, 2])
+def test_batched_refits_are_the_one_by_one_refits_bit_for_bit(refit_steps):
+    rng = np.random.default_rng(12)
+    points, normals = _room_points(rng, 1500, 2000)
+    points, normals = points.astype(np.float32), normals.astype(np.float32)
+    requests = []
+    # Three scenes of one size (a training step's), then one of another size, one too small
+    # to give a label, and two more of the first size: four batches of the loop's order.
+    for i, size in enumerate([3500, 3500, 3500, 2000, 60, 3500, 3500]):
+        quad = np.array([0.05, 0.1, 1.2, 1.0, 0.0, 0.0, 3.6, 2.3], dtype=np.float32)
+        quad[:3] += rng.normal(0, 0.05, 3).astype(np.float32)
+        pick = rng.permutation(len(points))[:size]
+        requests.append(RefineRequest(f"scan_{i}", 7, quad, points[pick], normals[pick]))
+    # The quantile size rule draws K_s taus per refit: their order matters.
+    config = SemiConfig(gmf_num_candidates=1024, gmf_refit_steps=refit_steps, gmf_reach=0.2)
+    loop_generator = torch.Generator().manual_seed(5)
+    one_by_one = [refine_request(r, config, loop_generator) for r in requests]
+    batched_generator = torch.Generator().manual_seed(5)
+    batched = refine_requests(requests, config, batched_generator)
+    assert [r.scan_id for r in batched] == [r.scan_id for r in requests]
+    for alone, together in zip(one_by_one, batched, strict=True):
+        assert alone.num_kept == together.num_kept
+        if alone.quad is None:
+            assert together.quad is None
+        else:
+            np.testing.assert_array_equal(together.quad, alone.quad)
+    assert one_by_one[4].quad is None and sum(r.quad is not None for r in one_by_one) == 6
+    # Both drew the same taus, no more: the refits after these stay the same too.
+    assert torch.equal(batched_generator.get_state(), loop_generator.get_state())
 
 
 def test_request_generator_keys_a_refits_draws_by_seed_scan_and_step():

@@ -683,7 +683,7 @@ def refine_walls_iteratively(
     reach: float = 0.5,
     generator: torch.Generator | None = None,
 ) -> Refinement:
-    """Walls of one scan refitted to its points ``steps`` times.
+    """Walls refitted to their scans' points ``steps`` times.
 
     Each step filters the points of every quad grown by ``reach`` metres past each edge and
     replaces the quad by the refit (``config.gmf_size_rule``) where it is valid. Without the
@@ -694,8 +694,9 @@ def refine_walls_iteratively(
     ``steps=1, reach=0`` is :func:`refine_quads`, the paper's single refit.
 
     Args:
-        points: (N, 3); normals: (N, 3) unit (any sign); quads: (P, 8); config: as
-            :func:`refine_quads`; generator: as :func:`refine_quads`.
+        points: (N, 3) one scan shared by every quad, or (P, N, 3) each quad's own scan.
+        normals: as ``points``, unit (any sign).
+        quads: (P, 8); config: as :func:`refine_quads`; generator: as :func:`refine_quads`.
     Returns:
         :class:`Refinement` of (P, ...): the last valid refit of each quad (the input where
         none was valid), ``valid`` where at least one step was, ``num_kept`` and
@@ -708,8 +709,14 @@ def refine_walls_iteratively(
     threshold = torch.full((count,), float("inf"), dtype=torch.float64, device=quads.device)
     if count == 0:
         return Refinement(quads, valid, num_kept, threshold)
-    points = points.expand(count, -1, -1)
-    normals = normals.expand(count, -1, -1)
+    if points.dim() == 2:
+        points = points.expand(count, -1, -1)
+        normals = normals.expand(count, -1, -1)
+    elif points.shape[0] != count or normals.shape != points.shape:
+        raise ValueError(
+            f"refine_walls_iteratively: points {tuple(points.shape)} and normals "
+            f"{tuple(normals.shape)} for {count} quads"
+        )
     for _ in range(steps):
         grown = quads.clone()
         grown[:, 6:8] += 2.0 * reach

@@ -3,9 +3,10 @@
 The training step submits one :class:`RefineRequest` per unlabelled scene (the teacher quad
 chosen by :func:`omnipq.semi.gmf.select_quad_to_refine`, in the scan's own frame) and reads
 refined quads back from a :class:`PseudoLabelBank`. :class:`InProcessRefiner` computes on
-submit (the paper's synchronous behaviour); the Ray actor pool in
-``omnipq.distributed.gmf_pool`` implements the same :class:`PseudoLabelRefiner` protocol and
-calls the same :func:`refine_request`. Everything crossing this boundary is numpy.
+submit (the paper's synchronous behaviour), a step's requests in one batched fit
+(:func:`refine_requests`); the Ray actor pool in ``omnipq.distributed.gmf_pool`` implements
+the same :class:`PseudoLabelRefiner` protocol and calls :func:`refine_request`, which gives
+the same refit from the same generator. Everything crossing this boundary is numpy.
 :class:`ScheduledRefiner` wraps either and hands each refit over a fixed number of steps
 after it was asked for, so that when a label enters the bank does not depend on timing.
 """
@@ -55,7 +56,7 @@ class RefinedQuad:
             refinement was not valid (too few kept points or a degenerate mixture fit): no
             pseudo-label for this request.
         num_kept: points the filter kept.
-        seconds: wall time of the refinement.
+        seconds: wall time of the refinement (of its batch, when refit with others).
         teacher_quad: (8,) float32 the request's teacher quad y_T, same frame: Eq. (10)
             matches the student to it, not to y_TR.
     """
@@ -74,22 +75,69 @@ def refine_request(
     """Refit one request's teacher quad (CPU, float64 fit): ``config.gmf_refit_steps`` GMF
     steps on the quad grown by ``config.gmf_reach`` (1 and 0: the paper's single refit,
     :func:`omnipq.semi.gmf.refine_quads`)."""
+    return _refine_together([request], config, generator)[0]
+
+
+def refine_requests(
+    requests: Sequence[RefineRequest],
+    config: SemiConfig,
+    generator: torch.Generator | None = None,
+) -> list[RefinedQuad]:
+    """:func:`refine_request` of each request in order, from one ``generator``, with the
+    requests that can share a batched fit refit together: runs of consecutive requests with
+    the same number of points (one training step's scenes all have ``model.num_points``).
+
+    The results are bit for bit those of the one-by-one loop: each row of the mixture fit
+    iterates on its own, and the K_s size quantiles are drawn row after row, as the loop
+    draws them. That holds for one refit step only; with ``gmf_refit_steps`` > 1 the loop
+    draws all of one request's steps before the next request's, so each request is refit
+    alone. ``seconds`` of each result is its batch's wall time (how long it waited).
+    """
+    results: list[RefinedQuad] = []
+    start = 0
+    while start < len(requests):
+        end = start + 1
+        if config.gmf_refit_steps == 1:
+            size = np.shape(requests[start].points)[0]
+            while end < len(requests) and np.shape(requests[end].points)[0] == size:
+                end += 1
+        results.extend(_refine_together(requests[start:end], config, generator))
+        start = end
+    return results
+
+
+def _refine_together(
+    requests: Sequence[RefineRequest], config: SemiConfig, generator: torch.Generator | None
+) -> list[RefinedQuad]:
+    """One batched refit of requests whose scans have the same number of points."""
     start = time.perf_counter()
-    points = torch.from_numpy(np.asarray(request.points, dtype=np.float32))  # (N, 3)
-    normals = torch.from_numpy(np.asarray(request.normals, dtype=np.float32))
-    quad = torch.from_numpy(np.asarray(request.quad, dtype=np.float32))[None]  # (1, 8)
+
+    def stacked(field: str) -> torch.Tensor:  # (M, ...) float32
+        return torch.from_numpy(
+            np.stack([np.asarray(getattr(r, field), dtype=np.float32) for r in requests])
+        )
+
     refinement = refine_walls_iteratively(
-        points, normals, quad, config, config.gmf_refit_steps, config.gmf_reach, generator
+        stacked("points"),  # (M, N, 3)
+        stacked("normals"),
+        stacked("quad"),  # (M, 8)
+        config,
+        config.gmf_refit_steps,
+        config.gmf_reach,
+        generator,
     )
-    valid = bool(refinement.valid[0])
-    return RefinedQuad(
-        scan_id=request.scan_id,
-        teacher_step=request.teacher_step,
-        quad=refinement.quads[0].numpy().astype(np.float32) if valid else None,
-        num_kept=int(refinement.num_kept[0]),
-        seconds=time.perf_counter() - start,
-        teacher_quad=np.asarray(request.quad, dtype=np.float32),
-    )
+    seconds = time.perf_counter() - start
+    return [
+        RefinedQuad(
+            scan_id=r.scan_id,
+            teacher_step=r.teacher_step,
+            quad=refinement.quads[i].numpy().astype(np.float32) if refinement.valid[i] else None,
+            num_kept=int(refinement.num_kept[i]),
+            seconds=seconds,
+            teacher_quad=np.asarray(r.quad, dtype=np.float32),
+        )
+        for i, r in enumerate(requests)
+    ]
 
 
 def request_generator(seed: int, request: RefineRequest) -> torch.Generator:
@@ -140,7 +188,7 @@ class InProcessRefiner:
     def submit(self, requests: list[RefineRequest]) -> int:
         if self._closed:
             raise RuntimeError("InProcessRefiner is closed")
-        done = [refine_request(r, self.config, self._generator) for r in requests]
+        done = refine_requests(requests, self.config, self._generator)
         self._done.extend(done)
         self._latencies.extend(r.seconds for r in done)
         return len(done)
