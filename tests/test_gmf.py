@@ -497,6 +497,20 @@ def test_batched_refits_are_the_one_by_one_refits_bit_for_bit(refit_steps):
     assert one_by_one[4].quad is None and sum(r.quad is not None for r in one_by_one) == 6
     # Both drew the same taus, no more: the refits after these stay the same too.
     assert torch.equal(batched_generator.get_state(), loop_generator.get_state())
+    # And each is the refit of its scan alone, through the (N, 3) one-scan path.
+    alone_generator = torch.Generator().manual_seed(5)
+    for r, together in zip(requests, batched, strict=True):
+        refit = refine_walls_iteratively(
+            torch.from_numpy(r.points),
+            torch.from_numpy(r.normals),
+            torch.from_numpy(r.quad)[None],
+            config,
+            refit_steps,
+            config.gmf_reach,
+            alone_generator,
+        )
+        if together.quad is not None:
+            np.testing.assert_array_equal(refit.quads[0].numpy(), together.quad)
 
 
 def test_request_generator_keys_a_refits_draws_by_seed_scan_and_step():
