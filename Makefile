@@ -15,10 +15,11 @@ demo: setup
 
 # Everything CI runs: lint, the fast suite, then the slow and the Ray/S3 integration tests.
 # pytest exits 5 when a selection collects nothing; that is not a failure here.
+# The slow suite prints its 15 slowest tests: where CI's minutes go (it must stay under 30).
 test: setup
 	@$(VENV)/bin/ruff check -q omnipq tests benchmarks && $(VENV)/bin/ruff format -q --check omnipq tests benchmarks
 	@$(PYTEST) -q -m "not slow and not ray" ; rc=$$?; [ $$rc -eq 5 ] && rc=0; [ $$rc -eq 0 ] || exit $$rc
-	@$(PYTEST) -q -m "slow or ray" ; rc=$$?; [ $$rc -eq 5 ] && rc=0; exit $$rc
+	@$(PYTEST) -q -m "slow or ray" --durations=15 ; rc=$$?; [ $$rc -eq 5 ] && rc=0; exit $$rc
 
 test-fast: setup
 	@$(PYTEST) -q -m "not slow and not ray" ; rc=$$?; [ $$rc -eq 5 ] && rc=0; exit $$rc

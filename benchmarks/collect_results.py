@@ -131,6 +131,7 @@ SECTIONS = [
     ("ray_train", "Ray Train scaling and the GMF pool: full mode (20 steps), quiet machine"),
     ("ray_split", "Ray Data: direct read, in visit order, through streaming_split (diagnostic)"),
     ("ray_schedule", "GMF delivery schedule: what waiting for the refits costs"),
+    ("data_start", "Ray Data: a rank's first batches, its datasets started together or not"),
     ("ray_notes", "Ray service: what changed"),
     ("synth", "Synthetic generator speed and statistics"),
     ("fps", "Farthest point sampling (preprocessing)"),

@@ -323,6 +323,10 @@ class RayConfig:
     # Scan files per Ray Data block (one read + preprocess task each): fewer task launches
     # and split-coordinator hops per scan; 1 gives the finest order at the block level.
     scans_per_block: int = 4
+    # Most read + preprocess tasks of one dataset running at once (0: as many as its CPU
+    # share allows). Each task may need a worker process of its own, which imports torch and
+    # open3d first; a small node that starts more of them than it has cores waits for all.
+    max_data_tasks: int = 0
     num_gmf_actors: int = 1
     cpus_per_gmf_actor: float = 0.25
     gmf_queue_size: int = 8
@@ -566,5 +570,7 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError("model.set_abstraction: at least one level is needed")
     if config.ray.scans_per_block < 1:
         raise ConfigError("ray.scans_per_block: must be at least 1")
+    if config.ray.max_data_tasks < 0:
+        raise ConfigError("ray.max_data_tasks: must be 0 (no cap) or more")
     if config.model.d_model % config.model.num_heads:
         raise ConfigError("model.d_model must be divisible by model.num_heads")

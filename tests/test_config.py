@@ -53,6 +53,8 @@ def test_wrong_type_is_an_error_naming_the_key():
         config_from_dict({"semi": {"gmf_delivery_lag": -1}})
     with pytest.raises(ConfigError, match="train.seed"):
         config_from_dict({"train": {"seed": -1}})
+    with pytest.raises(ConfigError, match="ray.max_data_tasks"):
+        config_from_dict({"ray": {"max_data_tasks": -1}})
 
 
 def test_gmf_on_the_whole_view_is_warned(caplog):

@@ -248,8 +248,8 @@ def test_pool_bigger_than_object_store_streams(big_pool, tmp_path):
 
         # Several epochs in one streamed pass (uneven blocks of 3 + 3 + 2 files, bad files
         # among them): every good scan once per epoch, each epoch with other views.
-        def two_epochs(start: int) -> dict[tuple[str, int], np.ndarray]:
-            block3 = RayConfig(cpus_per_data_task=0.5, scans_per_block=3)
+        def two_epochs(start: int, max_tasks: int = 0) -> dict[tuple[str, int], np.ndarray]:
+            block3 = RayConfig(cpus_per_data_task=0.5, scans_per_block=3, max_data_tasks=max_tasks)
             return _ids_and_views(
                 dataset(pools.labelled[:8], 128, ray_config=block3, num_passes=2, start=start)
             )
@@ -258,6 +258,10 @@ def test_pool_bigger_than_object_store_streams(big_pool, tmp_path):
         full = two_epochs(0)
         assert sorted(full) == sorted((g, e) for g in good for e in (0, 1))
         assert all(not np.array_equal(full[(g, 0)], full[(g, 1)]) for g in good)
+        # One task at a time (ray.max_data_tasks) reads the same rows.
+        one_at_a_time = two_epochs(0, max_tasks=1)
+        assert sorted(one_at_a_time) == sorted(full)
+        assert all(np.array_equal(one_at_a_time[key], full[key]) for key in full)
         # A resumed run's dataset: the seeded order without the visits already read, with
         # the views the uninterrupted run drew for them.
         rest = [(Path(v.path).stem, v.epoch) for v in epoch_order(pools.labelled[:8], 2, 0)[5:]]

@@ -145,22 +145,12 @@ def steady(request, two_nodes, workdir):
     from omnipq.distributed.trainer import run_training
 
     mode = request.param
-    return mode, run_training(smoke_config(workdir, f"steady-{mode}", *MODES[mode]), False)
-
-
-def test_a_rerun_repeats_the_run_bit_for_bit(steady, workdir):
-    from omnipq.distributed.trainer import run_training
-
-    mode, summary = steady
-    again = run_training(smoke_config(workdir, f"again-{mode}", *MODES[mode]), evaluate=False)
+    summary = run_training(smoke_config(workdir, f"steady-{mode}", *MODES[mode]), False)
     first = reported(summary)
     assert sorted(first) == [3, 6, 9] and all(np.isfinite(row[1]) for row in first.values())
-    # Each rank read the scans of its own slots of the seeded order, in order, drew the
-    # same dropout masks and refit quantiles, and its bank took the same labels at the same
-    # steps: the same losses, labels and weights at each report.
-    assert reported(again) == first
     assert first[3][2] != first[9][2]  # the weights moved
     assert summary.metrics["bank_size"] > 0 and summary.gmf_mode == GMF_MODES[mode]
+    return mode, summary
 
 
 def registered_checkpoints(snapshot: Path) -> list:
@@ -249,10 +239,20 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, stea
         len(starts) // 2
     )
     assert summary.metrics["teacher_identical"]
-    # Every rank resumed its own random streams and data slots (and, scheduled, the bank
-    # and its refits in flight), so the redone steps and the rest are the uninterrupted
+    # First, a run repeats: the first attempt's reports up to the kill are the uninterrupted
+    # run's. Each rank read the scans of its own slots of the seeded order, in order, drew
+    # the same dropout masks and refit quantiles, and its bank took the same labels at the
+    # same steps. (A failure here is not the restore's: the run itself does not repeat.)
+    expected = reported(uninterrupted)
+    first_attempt = {
+        row["step"]: tuple(row[k] for k in COMPARED) for row in history if row["attempt"] == 1
+    }
+    assert first_attempt and all(step <= step_at_kill for step in first_attempt)
+    assert first_attempt == {step: expected[step] for step in first_attempt}
+    # Then every rank resumed its own random streams and data slots (and, scheduled, the
+    # bank and its refits in flight), so the redone steps and the rest are the uninterrupted
     # run's, bit for bit.
-    assert reported(summary) == reported(uninterrupted)
+    assert reported(summary) == expected
 
 
 def test_each_rank_gets_its_own_refit_draws_back(caplog):

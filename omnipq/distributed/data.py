@@ -319,7 +319,7 @@ def scan_dataset(
         override_num_blocks=max(1, -(-len(visits) // max(1, ray_config.scans_per_block))),
     )
     # A whole block per call (batch_size=None), at a fractional CPU share (the default of
-    # 1 CPU would starve a 2-core box).
+    # 1 CPU would starve a 2-core box), at most ``max_data_tasks`` at once when capped.
     return ds.map_batches(
         prepare_block,
         batch_size=None,
@@ -333,6 +333,7 @@ def scan_dataset(
             "ledger": ledger,
         },
         num_cpus=ray_config.cpus_per_data_task,
+        compute=ray.data.TaskPoolStrategy(size=ray_config.max_data_tasks or None),
     )
 
 
