@@ -213,9 +213,19 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, stea
     assert restored in (3, 6) and restored <= step_at_kill
     assert summary.ledger.steps_redone >= step_at_kill - restored >= 0
     assert summary.metrics["restored_from_step"] == restored
-    # Student AND teacher came from that checkpoint (its report recorded their digests).
     ckpt = Path(summary.checkpoint)
     history = [json.loads(line) for line in (ckpt / "metrics.jsonl").read_text().splitlines()]
+    # First, the run repeats: the first attempt's reports up to the kill are the
+    # uninterrupted run's. Each rank read the scans of its own slots of the seeded order, in
+    # order, drew the same dropout masks and refit quantiles, and its bank took the same
+    # labels at the same steps. (A failure here is not the restore's: runs do not repeat.)
+    expected = reported(uninterrupted)
+    first_attempt = {
+        row["step"]: tuple(row[k] for k in COMPARED) for row in history if row["attempt"] == 1
+    }
+    assert first_attempt and all(step <= step_at_kill for step in first_attempt)
+    assert first_attempt == {step: expected[step] for step in first_attempt}
+    # Student AND teacher came from that checkpoint (its report recorded their digests).
     (at_restore,) = [row for row in history if row["step"] == restored and row["attempt"] == 1]
     assert summary.metrics["restored_teacher_digest"] == at_restore["teacher_digest"]
     assert summary.metrics["restored_student_digest"] == at_restore["student_digest"]
@@ -239,16 +249,6 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, stea
         len(starts) // 2
     )
     assert summary.metrics["teacher_identical"]
-    # First, a run repeats: the first attempt's reports up to the kill are the uninterrupted
-    # run's. Each rank read the scans of its own slots of the seeded order, in order, drew
-    # the same dropout masks and refit quantiles, and its bank took the same labels at the
-    # same steps. (A failure here is not the restore's: the run itself does not repeat.)
-    expected = reported(uninterrupted)
-    first_attempt = {
-        row["step"]: tuple(row[k] for k in COMPARED) for row in history if row["attempt"] == 1
-    }
-    assert first_attempt and all(step <= step_at_kill for step in first_attempt)
-    assert first_attempt == {step: expected[step] for step in first_attempt}
     # Then every rank resumed its own random streams and data slots (and, scheduled, the
     # bank and its refits in flight), so the redone steps and the rest are the uninterrupted
     # run's, bit for bit.
