@@ -133,10 +133,15 @@ COMPARED = ("step", "loss", "student_digest", "teacher_digest", "gmf_generator_d
 COMPARED += ("bank_digest", "pseudo_labels_accepted")
 
 
+def compared(rows) -> dict[int, tuple]:
+    """step -> the compared values of each of these reports (a later one of a step wins)."""
+    return {row["step"]: tuple(row[k] for k in COMPARED) for row in rows}
+
+
 def reported(summary) -> dict[int, tuple]:
     """step -> the compared values of each report in the run's final checkpoint."""
     rows = (Path(summary.checkpoint) / "metrics.jsonl").read_text().splitlines()
-    return {row["step"]: tuple(row[k] for k in COMPARED) for row in map(json.loads, rows)}
+    return compared(map(json.loads, rows))
 
 
 @pytest.fixture(scope="module", params=sorted(MODES))
@@ -220,9 +225,7 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, stea
     # order, drew the same dropout masks and refit quantiles, and its bank took the same
     # labels at the same steps. (A failure here is not the restore's: runs do not repeat.)
     expected = reported(uninterrupted)
-    first_attempt = {
-        row["step"]: tuple(row[k] for k in COMPARED) for row in history if row["attempt"] == 1
-    }
+    first_attempt = compared(row for row in history if row["attempt"] == 1)
     assert first_attempt and all(step <= step_at_kill for step in first_attempt)
     assert first_attempt == {step: expected[step] for step in first_attempt}
     # Student AND teacher came from that checkpoint (its report recorded their digests).
