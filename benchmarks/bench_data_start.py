@@ -108,8 +108,10 @@ def main() -> int:
     import ray
     import torch
 
+    from omnipq.config import load_job
     from omnipq.data.store import list_scan_paths
-    from omnipq.job import absolute_local_paths, ensure_synthetic_data, load_job
+    from omnipq.data.synth import ensure_synthetic_data
+    from omnipq.job import absolute_local_paths
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-data-start-"))
     config, specs = load_job(
@@ -117,7 +119,7 @@ def main() -> int:
     )
     specs.pop("val", None)
     config = absolute_local_paths(config)
-    ensure_synthetic_data(config, specs)
+    ensure_synthetic_data(config.data, specs)
     paths = list_scan_paths(config.data.train)
     times: list[list[tuple[float, float]]] = [[] for _ in WAYS]
     for trial in range(args.trials):

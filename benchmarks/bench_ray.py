@@ -382,7 +382,9 @@ def main() -> int:
     torch.set_num_threads(1)  # Ray workers run single-threaded too (OMP_NUM_THREADS=1)
     import ray
 
-    from omnipq.job import absolute_local_paths, ensure_synthetic_data, load_job
+    from omnipq.config import load_job
+    from omnipq.data.synth import ensure_synthetic_data
+    from omnipq.job import absolute_local_paths
 
     parts = set(args.parts.split(","))
     tmp = Path(tempfile.mkdtemp(prefix="bench-ray-"))
@@ -402,7 +404,7 @@ def main() -> int:
     )
     specs.pop("val", None)
     config = absolute_local_paths(config)
-    ensure_synthetic_data(config, specs)
+    ensure_synthetic_data(config.data, specs)
     ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
     rows = []
     from omnipq.data.store import list_scan_paths

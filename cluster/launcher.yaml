@@ -6,7 +6,9 @@ upscaling_speed: 1.0
 idle_timeout_minutes: 10
 
 docker:
-  image: omnipq:cpu            # docker/Dockerfile; omnipq:gpu for GPU workers
+  # docker/Dockerfile, pushed to a registry the VMs can pull from (a tag built only on
+  # your machine cannot be pulled): e.g. docker tag omnipq:cpu <registry>/omnipq:cpu.
+  image: <registry>/omnipq:cpu  # <registry>/omnipq:gpu for GPU workers
   container_name: omnipq
   pull_before_run: true
 
@@ -35,7 +37,7 @@ available_node_types:
     resources: {}
     node_config: {InstanceType: g5.2xlarge}
     docker:
-      worker_image: omnipq:gpu
+      worker_image: <registry>/omnipq:gpu
 
 head_node_type: head
 

@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import tomllib
 
 log = logging.getLogger(__name__)
 
@@ -232,8 +231,11 @@ class SemiConfig:
     # Which teacher quad of a scene is refitted: uniform | weighted | best
     # (semi.gmf.select_quad_to_refine; the paper does not say, uniform is the released rule).
     gmf_pick: str = "uniform"
-    # The points nearest the quad (hybrid metric) that the mixture is fitted to: the paper's
-    # 10,000 of its 40,000-point scans. Keep it well below model.num_points.
+    # The points nearest the quad (hybrid metric) that the mixture is fitted to. The released
+    # code fits 10,000 points of its 40,000-point views (how it picks them is not recorded);
+    # fitting the nearest ones is omnipq's choice (semi.gmf._nearest_candidates says why), so
+    # this count is a setting the paper does not have. Keep it well below model.num_points:
+    # the finished small-preset grids fitted a quarter of the view (1024 of 4096).
     gmf_num_candidates: int = 10000
     gmf_min_points: int = 300
     gmf_num_size_samples: int = 16  # K_s
@@ -410,6 +412,15 @@ def _build(cls, values: dict, where: str):
         raise ConfigError(
             f"{where or 'top level'}: unknown key(s) {unknown}; known: {sorted(names)}"
         )
+    missing = sorted(
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.name not in values
+        and f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
+    )
+    if missing:
+        raise ConfigError(f"{where or 'top level'}: missing key(s) {missing}")
     values = dict(values)
     if cls is ModelConfig:
         values = {**model_preset(values.get("preset", "small")), **values}
@@ -439,6 +450,47 @@ def load_config(path: str | Path, overrides: dict | None = None) -> JobConfig:
         values = merge_dicts(values, overrides)
     try:
         return config_from_dict(values)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
+
+
+SYNTH_KEYS = ("train", "val", "unlabelled")
+
+
+@dataclass(frozen=True)
+class SynthSpec:
+    """Synthetic rooms to generate into one data folder when it does not exist: a job
+    file's ``[synthesize.<train|val|unlabelled>]`` table, e.g.
+    ``[synthesize.train] domain = "scannet", num_scans = 24, seed = 0``."""
+
+    domain: str
+    num_scans: int
+    seed: int = 0
+
+
+def load_job(path: str | Path, overrides: list[str]) -> tuple[JobConfig, dict[str, SynthSpec]]:
+    """The validated config and the ``[synthesize]`` specs of a job file; ``overrides`` are
+    ``--set SECTION.KEY=VALUE`` texts. Both entry points (the local ``omnipq train`` and the
+    Ray ``python -m omnipq.job``) read job files so, so one file runs under either."""
+    path = Path(path)
+    try:
+        values = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such job file") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    values = merge_dicts(values, parse_overrides(overrides))
+    synth_table = values.pop("synthesize", {})
+    unknown = sorted(set(synth_table) - set(SYNTH_KEYS))
+    if unknown:
+        raise ConfigError(
+            f"{path}: synthesize: unknown key(s) {unknown}; known: {list(SYNTH_KEYS)}"
+        )
+    try:
+        specs = {
+            key: _coerce(spec, SynthSpec, f"synthesize.{key}") for key, spec in synth_table.items()
+        }
+        return config_from_dict(values), specs
     except ConfigError as error:
         raise ConfigError(f"{path}: {error}") from None
 
@@ -551,8 +603,8 @@ def validate_config(config: JobConfig) -> None:
         # wrong populations: benchmarks/results/gmf_filter_precision.md.
         log.warning(
             "semi.gmf_num_candidates = %d is not below model.num_points = %d: GMF's mixture "
-            "is fitted to the whole view, not to the points near the quad; the paper fits "
-            "it to 10,000 of a 40,000-point scan (a quarter: %d here)",
+            "is fitted to the whole view, not to the points near the quad; the released code "
+            "fits 10,000 of a 40,000-point view (a quarter: %d here)",
             config.semi.gmf_num_candidates,
             config.model.num_points,
             config.model.num_points // 4,

@@ -1,13 +1,14 @@
 """The distributed entry point: ``python -m omnipq.job --config jobs/smoke.toml``.
 
-Works directly (starts or joins a local Ray cluster) and under
+Works directly (starts a fresh local Ray cluster, or joins ``ray.address`` /
+``RAY_ADDRESS``) and under
 ``ray job submit --working-dir . -- python -m omnipq.job --config ...`` (joins the
 job's cluster). Prints the run summary as one ``OMNIPQ_SUMMARY {json}`` line,
 writes ``<run_dir>/summary.json`` and exits 0 only when training finished.
 
-A job file may carry a ``[synthesize]`` table, read only here: each entry names a
-data folder key and the synthetic rooms to generate there when it is missing, e.g.
-``[synthesize.train] domain = "scannet", num_scans = 24, seed = 0``.
+A job file may carry a ``[synthesize]`` table (:class:`omnipq.config.SynthSpec`): each
+entry names a data folder key and the synthetic rooms to generate there when it is
+missing. The local ``omnipq train`` reads it the same way.
 """
 
 from __future__ import annotations
@@ -17,47 +18,13 @@ import json
 import logging
 import os
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
-import tomllib
-
-from omnipq.config import ConfigError, JobConfig, config_from_dict, merge_dicts, parse_overrides
+from omnipq.config import ConfigError, JobConfig, load_job
+from omnipq.data.synth import ensure_synthetic_data
 
 log = logging.getLogger("omnipq.job")
-
-SYNTH_KEYS = ("train", "val", "unlabelled")
-
-
-@dataclass(frozen=True)
-class SynthSpec:
-    """Synthetic rooms to generate into one data folder when it does not exist."""
-
-    domain: str
-    num_scans: int
-    seed: int = 0
-
-
-def load_job(path: str, overrides: list[str]) -> tuple[JobConfig, dict[str, SynthSpec]]:
-    """The validated config and the ``[synthesize]`` specs of a job file."""
-    try:
-        values = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such job file") from None
-    for text in overrides:
-        values = merge_dicts(values, parse_overrides([text]))
-    synth_table = values.pop("synthesize", {})
-    unknown = sorted(set(synth_table) - set(SYNTH_KEYS))
-    if unknown:
-        raise ConfigError(
-            f"{path}: synthesize: unknown key(s) {unknown}; known: {list(SYNTH_KEYS)}"
-        )
-    specs = {key: SynthSpec(**spec) for key, spec in synth_table.items()}
-    try:
-        config = config_from_dict(values)
-    except ConfigError as error:
-        raise ConfigError(f"{path}: {error}") from None
-    return config, specs
 
 
 def output_root(cwd: Path | None = None) -> Path:
@@ -96,18 +63,6 @@ def absolute_local_paths(config: JobConfig, cwd: Path | None = None) -> JobConfi
     run = replace(config.run, out_dir=fix(config.run.out_dir, outputs))
     ray_section = replace(config.ray, storage_path=fix(config.ray.storage_path, outputs))
     return replace(config, data=data, run=run, ray=ray_section)
-
-
-def ensure_synthetic_data(config: JobConfig, specs: dict[str, SynthSpec]) -> None:
-    """Generate each ``[synthesize]`` folder that is missing (local folders only)."""
-    for key, spec in specs.items():
-        location = getattr(config.data, key)
-        if not location or "://" in location or Path(location).is_dir():
-            continue
-        from omnipq.data.synth import synthesize_dataset
-
-        log.info("generating %d synthetic %s rooms into %s", spec.num_scans, spec.domain, location)
-        synthesize_dataset(spec.domain, spec.num_scans, spec.seed, location)
 
 
 def connect_ray(config: JobConfig) -> None:
@@ -149,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     config = absolute_local_paths(config)
-    ensure_synthetic_data(config, specs)
+    ensure_synthetic_data(config.data, specs)
     connect_ray(config)
     from omnipq.distributed.trainer import run_training, write_summary
 

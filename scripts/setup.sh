@@ -1,19 +1,36 @@
 #!/usr/bin/env bash
 # Creates .venv and installs omnipq with its test tools; safe to rerun.
-# The one system library needed is libusb-1.0 (open3d's import links to it).
+# open3d's import links to system libraries: libusb-1.0 everywhere, and on Linux the GL,
+# EGL and X11 client libraries (measured with ldd on open3d 0.20's pybind module).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SELF=scripts/setup.sh
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+if ! "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
+  echo "setup: omnipq needs Python 3.11 or newer (tomllib); set PYTHON=python3.11 or newer" >&2
+  exit 1
+fi
+
+# ctypes finds a library without ldconfig on PATH (a non-root Debian user) and on macOS.
+has_library() {
+  "$PYTHON" -c "import ctypes.util, sys; sys.exit(ctypes.util.find_library('$1') is None)"
+}
+missing=()
+has_library usb-1.0 || missing+=(libusb-1.0-0)
+if [ "$(uname -s)" = Linux ]; then
+  has_library GL || missing+=(libgl1)
+  has_library EGL || missing+=(libegl1)
+  has_library X11 || missing+=(libx11-6)
+fi
+if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
-    echo "setup: installing libusb-1.0-0 (needed by open3d)"
-    apt-get update -qq >/dev/null && apt-get install -y -qq libusb-1.0-0 >/dev/null
+    echo "setup: installing ${missing[*]} (needed by open3d)"
+    apt-get update -qq >/dev/null && apt-get install -y -qq "${missing[@]}" >/dev/null
   else
-    echo "setup: open3d needs the system library libusb-1.0; install it first:" >&2
-    echo "       sudo apt-get install -y libusb-1.0-0   (Debian/Ubuntu)" >&2
+    echo "setup: open3d needs system libraries that are missing; install them first:" >&2
+    echo "       sudo apt-get install -y ${missing[*]}   (Debian/Ubuntu)" >&2
     echo "       brew install libusb                    (macOS)" >&2
     exit 1
   fi

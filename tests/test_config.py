@@ -78,7 +78,7 @@ def test_round_trip_through_plain_values():
 def test_every_job_file_loads(tmp_path):
     from pathlib import Path
 
-    from omnipq.job import load_job
+    from omnipq.config import load_job
 
     jobs = sorted((Path(__file__).resolve().parents[1] / "jobs").glob("*.toml"))
     assert len(jobs) >= 4
@@ -116,3 +116,22 @@ def test_outputs_of_a_submitted_job_outlive_its_package_copy(tmp_path, monkeypat
         ).run.out_dir
         == "s3://b/runs"
     )
+
+
+def test_job_file_synthesize_table_errors_name_the_file_and_key(tmp_path):
+    from omnipq.config import SynthSpec, load_job
+
+    path = tmp_path / "job.toml"
+    path.write_text('[synthesize.train]\ndomain = "scannet"\nnum_scans = 3\n')
+    assert load_job(path, [])[1] == {"train": SynthSpec("scannet", 3, 0)}
+    path.write_text('[synthesize.train]\ndomain = "scannet"\n')
+    with pytest.raises(
+        ConfigError, match=r"job.toml: synthesize.train: missing key\(s\) \['num_scans'\]"
+    ):
+        load_job(path, [])
+    path.write_text('[synthesize.test]\ndomain = "scannet"\nnum_scans = 3\n')
+    with pytest.raises(ConfigError, match=r"job.toml: synthesize: unknown key\(s\) \['test'\]"):
+        load_job(path, [])
+    path.write_text('[synthesize.val]\ndomain = "arkit"\nnum_scans = "many"\n')
+    with pytest.raises(ConfigError, match="synthesize.val.num_scans: expected an integer"):
+        load_job(path, [])

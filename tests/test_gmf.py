@@ -349,19 +349,58 @@ def test_refine_quads_flags_an_empty_neighbourhood():
     assert torch.isfinite(result.quads).all()
 
 
-def test_candidate_cap_and_fixed_mask():
+def _hemisphere_metric_total(points, normals, quad):
+    """Eqs. (4)-(7) summed, with each normal first turned into the quad normal's hemisphere."""
+    flipped = normals * np.where(normals @ quad[3:6] < 0, -1.0, 1.0)[:, None]
+    return _numpy_metric(points, flipped, quad).sum(1)
+
+
+@pytest.mark.parametrize("num_candidates, expected", [(1000, 1000), (10000, 4000)])
+def test_mixture_sees_the_nearest_candidates_by_the_hybrid_metric(num_candidates, expected):
     rng = np.random.default_rng(9)
     points, normals = _room_points(rng, 2000, 2000)
-    config = SemiConfig(gmf_num_candidates=1000, gmf_min_points=50)
-    result = refine_quads(
+    kept = filter_quad_points(
         torch.tensor(points[None]),
         torch.tensor(normals[None]),
         None,
         torch.tensor(TRUE_WALL[None]),
-        config,
-        torch.Generator().manual_seed(1),
+        SemiConfig(gmf_num_candidates=num_candidates),  # 10000: all 4000 points
     )
-    assert result.num_kept.item() <= 1000
+    assert kept.points.shape == (1, expected, 3) and kept.keep.shape == (1, expected)
+    # The candidates are the `expected` smallest float64 metric values (rows keep no order).
+    reference = np.sort(_hemisphere_metric_total(points, normals, TRUE_WALL))[:expected]
+    chosen = _hemisphere_metric_total(kept.points[0].numpy(), kept.normals[0].numpy(), TRUE_WALL)
+    np.testing.assert_allclose(np.sort(chosen), reference, atol=1e-9)
+    assert kept.fit_ok.item() and 0 < int(kept.keep.sum()) < expected
+
+
+def test_filter_ignores_the_sign_of_point_normals():
+    # Estimated normals have no sign: flipping any of them changes neither the candidates
+    # nor the verdict, and the normals handed on all face the quad normal's way.
+    rng = np.random.default_rng(10)
+    points, normals = _room_points(rng, 2000, 2000)
+    signs = rng.choice([-1.0, 1.0], (len(points), 1))
+    config = SemiConfig(gmf_num_candidates=1000)
+    runs = [
+        filter_quad_points(
+            torch.tensor(points[None]),
+            torch.tensor(n[None]),
+            None,
+            torch.tensor(TRUE_WALL[None]),
+            config,
+        )
+        for n in (normals, normals * signs)
+    ]
+    torch.testing.assert_close(runs[0].points, runs[1].points)
+    torch.testing.assert_close(runs[0].normals, runs[1].normals)
+    assert torch.equal(runs[0].keep, runs[1].keep) and runs[0].keep.any()
+    facing = runs[1].normals[0].numpy() @ TRUE_WALL[3:6]
+    assert (facing >= 0).all()
+
+
+def test_candidate_cap_and_fixed_mask():
+    rng = np.random.default_rng(9)
+    points, normals = _room_points(rng, 2000, 2000)
     perpendicular = torch.tensor([[0.1, 0.2, 0.3]])
     assert fixed_epsilon_keep_mask(perpendicular, 0.2).tolist() == [[True, True, False]]
     # The fixed filter ignores the cap: it keeps every point within epsilon of the plane.

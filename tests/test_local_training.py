@@ -331,6 +331,29 @@ def test_cli_train_does_not_import_ray(dataset, tmp_path):
         assert result[key] == summary["final_eval"][key], key
 
 
+@pytest.mark.slow
+def test_cli_train_runs_a_ray_job_file_and_makes_its_synthetic_data(tmp_path):
+    # One job file runs under either entry point: `omnipq train` on the Ray smoke job
+    # generates its [synthesize] folders (16 + 4 rooms) when missing, then trains.
+    repo = Path(__file__).resolve().parents[1]
+    data = tmp_path / "data"
+    done = subprocess.run(
+        [sys.executable, "-m", "omnipq", "train", "--config", str(repo / "jobs/smoke.toml")]
+        + ["--set", f"data.train={json.dumps(str(data / 'train'))}"]
+        + ["--set", f"data.val={json.dumps(str(data / 'val'))}"]
+        + ["--set", f"run.out_dir={json.dumps(str(tmp_path / 'runs'))}"]
+        + ["--set", "train.num_steps=1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert len(list((data / "train").glob("*.npz"))) == 16
+    assert len(list((data / "val").glob("*.npz"))) == 4
+    summary = json.loads((tmp_path / "runs" / "smoke" / "metrics.json").read_text())
+    assert summary["steps"] == 1 and summary["final_eval"]["num_scans"] == 4
+
+
 def test_checkpoint_has_teacher_only_for_runs_with_one(dataset, tmp_path):
     from omnipq.training.checkpoint import checkpoint_has_teacher, save_checkpoint
     from omnipq.training.state import build_train_state

@@ -19,7 +19,8 @@ import torch
 
 ray = pytest.importorskip("ray")
 
-from omnipq.job import ensure_synthetic_data, load_job  # noqa: E402
+from omnipq.config import load_job  # noqa: E402
+from omnipq.data.synth import ensure_synthetic_data  # noqa: E402
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -42,7 +43,7 @@ def smoke_config(tmp: Path, name: str, *overrides: str):
             *overrides,
         ],
     )
-    ensure_synthetic_data(config, specs)
+    ensure_synthetic_data(config.data, specs)
     return config
 
 

@@ -28,7 +28,7 @@ missing) and ``arkit`` (30-80k points, heavier clutter and noise, partial
 coverage, larger rooms, floor not at z = 0; walls axis-aligned as in ARKitScenes' labels).
 
 Pure functions of a :class:`numpy.random.Generator`; the only I/O is in
-:func:`synthesize_dataset` / :func:`run_synth`.
+:func:`synthesize_dataset`, :func:`ensure_synthetic_data` and :func:`run_synth`.
 """
 
 from __future__ import annotations
@@ -36,9 +36,11 @@ from __future__ import annotations
 import argparse
 import logging
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
+from omnipq.config import DataConfig, SynthSpec
 from omnipq.data.scan import MAX_WALLS, Scan, validate_scan
 from omnipq.geometry.quads import quads_from_segment
 
@@ -1539,6 +1541,17 @@ def synthesize_dataset(
     manifest = {**synth_manifest(domain, seed, params), "num_scans": num_scans}
     store.pipe_file(posixpath.join(folder, SYNTH_MANIFEST), json.dumps(manifest).encode())
     return paths
+
+
+def ensure_synthetic_data(data: DataConfig, specs: dict[str, SynthSpec]) -> None:
+    """Generate each ``[synthesize]`` folder of a job file that is missing (local folders
+    only: an S3 pool is the user's data, never generated)."""
+    for key, spec in specs.items():
+        location = getattr(data, key)
+        if not location or "://" in location or Path(location).is_dir():
+            continue
+        log.info("generating %d synthetic %s rooms into %s", spec.num_scans, spec.domain, location)
+        synthesize_dataset(spec.domain, spec.num_scans, spec.seed, location)
 
 
 def run_synth(args: argparse.Namespace) -> int:

@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import json
 import logging
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import tomllib
 
 from omnipq.config import (
     has_teacher,

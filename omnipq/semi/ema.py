@@ -40,8 +40,9 @@ def create_teacher(student: nn.Module) -> nn.Module:
 def update_teacher(teacher: nn.Module, student: nn.Module, momentum: float) -> None:
     """In place: teacher parameters <- momentum * teacher + (1 - momentum) * student.
 
-    Buffers (e.g. batch-norm statistics) are copied from the student rather than averaged,
-    as in the released code, which averages parameters only. Parameters are matched by
+    The released code averages parameters only. Buffers (e.g. batch-norm statistics) are
+    copied from the student here: the teacher never runs in train mode, so its own
+    running statistics would stay those of the step it was copied at. Parameters are matched by
     position; the two modules must have the same architecture.
     """
     if not 0.0 <= momentum <= 1.0:

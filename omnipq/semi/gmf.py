@@ -409,9 +409,11 @@ def mixture_keep_mask(
     mask: torch.Tensor | None = None,
     threshold: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """(M, N) bool: the points the fitted mixture assigns to the quad (Sec. III-B, line 310).
+    """(M, N) bool: the points the fitted mixture assigns to the quad (Sec. III-B).
 
-    A point is kept when ``w_0 P(x | theta_0) >= w_1 P(x | theta_1)``, read as the paper's
+    A point is kept when ``w_0 P(x | theta_0) >= w_1 P(x | theta_1)`` (component 0: the
+    quad): the paper's prose, "when the former is larger than the latter, we keep this
+    point"; its printed inequality has the sign the other way round. Read as the paper's
     "intersection point of the two component PDFs works as a per-quad threshold": keep
     ``x <= crossing`` (see :func:`mixture_threshold`). Between the two means this is exactly
     the density rule; below mean_0 it also keeps the points closest to the quad, which the

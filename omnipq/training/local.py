@@ -15,7 +15,8 @@ from pathlib import Path
 
 import torch
 
-from omnipq.config import JobConfig, load_config, parse_overrides, uses_gmf
+from omnipq.config import JobConfig, load_job, uses_gmf
+from omnipq.data.synth import ensure_synthetic_data
 from omnipq.monitoring.sink import MetricsSink, NullSink
 from omnipq.semi.refiner import (
     BANK_CHECKPOINT_KEY,
@@ -314,7 +315,10 @@ def _checkpoint(path: Path, state: TrainState, sink: MetricsSink, gmf: LocalGmf 
 
 def run_train(args: argparse.Namespace) -> int:
     """``omnipq train --config jobs/X.toml [--resume] [--set section.key=value ...]``."""
-    config = load_config(args.config, parse_overrides(list(getattr(args, "set", []) or [])))
+    # The same job files as ``python -m omnipq.job``: their [synthesize] folders are
+    # generated here too when missing.
+    config, specs = load_job(args.config, list(getattr(args, "set", []) or []))
+    ensure_synthetic_data(config.data, specs)
     summary = train_local(config, resume=bool(args.resume))
     print(json.dumps({k: v for k, v in summary.items() if k != "bad_files"}, indent=2))
     return 0
