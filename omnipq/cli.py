@@ -36,8 +36,14 @@ def _handler(dotted: str):
 
 
 def _add_postprocess_arguments(parser: argparse.ArgumentParser) -> None:
-    """The eval-section overrides ``predict`` and ``eval`` share
-    (training.predict.eval_config_from_args reads them)."""
+    """The weights and eval-section overrides ``predict`` and ``eval`` share
+    (training.predict reads them)."""
+    parser.add_argument(
+        "--weights",
+        choices=("auto", "student", "teacher"),
+        default="auto",
+        help="auto: the EMA teacher when the checkpoint has one (as the training's evaluation)",
+    )
     parser.add_argument("--score-threshold", type=float, default=None)
     parser.add_argument("--nms-iou", type=float, default=None)
     parser.add_argument(
@@ -119,12 +125,6 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--checkpoint", required=True)
     evaluate.add_argument("--data", required=True)
     _add_postprocess_arguments(evaluate)
-    evaluate.add_argument(
-        "--weights",
-        choices=("auto", "student", "teacher"),
-        default="auto",
-        help="auto: the EMA teacher when the checkpoint has one (as the training's evaluation)",
-    )
     evaluate.set_defaults(run=_handler("omnipq.training.predict:run_eval"))
 
     score = commands.add_parser("score", help="score a predictions file against a labelled dataset")

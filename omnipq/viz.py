@@ -215,14 +215,13 @@ def _read_predictions(path: str, scan_id: str) -> np.ndarray:
 
 def _predict_with_checkpoint(checkpoint: str, scan: Scan) -> np.ndarray:
     try:
-        from omnipq.training.checkpoint import load_model_for_inference
-        from omnipq.training.predict import predict_scan
+        from omnipq.training.predict import inference_model, predict_walls
     except ImportError as error:  # the model stack is optional for rendering
         raise SystemExit(
             f"--checkpoint needs the model code, which failed to import: {error}"
         ) from None
-    model, config = load_model_for_inference(checkpoint)
-    return predict_scan(model, scan, config.model, config.eval)
+    model, config, _ = inference_model(checkpoint)  # the walls omnipq eval scores
+    return predict_walls(model, config, scan, config.eval)
 
 
 def run_viz(args: argparse.Namespace) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import shutil
@@ -25,7 +26,7 @@ from omnipq.data.arkit import (
 )
 from omnipq.data.convert import run_convert
 from omnipq.data.pointcloud import estimate_normals, load_point_cloud, write_point_cloud
-from omnipq.data.scan import MAX_WALLS, Scan, ScanError, validate_scan
+from omnipq.data.scan import MAX_WALLS, Scan, ScanError, cap_walls, validate_scan
 from omnipq.data.scannet import (
     load_labelled_votenet_scan,
     load_scenecad_json,
@@ -162,16 +163,24 @@ def test_scenecad_json_and_labelled_scan(tmp_path):
         load_scenecad_json(tmp_path / "bad.json")
 
 
-def test_scenecad_keeps_at_most_32_walls():
+def test_scenecad_keeps_at_most_32_walls_and_says_so(caplog):
     rng = np.random.default_rng(1)
     polygons = []
     for _ in range(40):
         x, y = rng.uniform(0, 10, size=2)
         # y-up frame, identity alignment: a vertical quad in the x / y-up plane at depth z.
         polygons.append(np.array([[x, 0, -y], [x + 1, 0, -y], [x + 1, 2, -y], [x, 2, -y]]))
-    walls = walls_from_scenecad(polygons, np.eye(4))
-    assert walls.shape == (MAX_WALLS, 8)
-    np.testing.assert_allclose(walls[:, 6:8], np.tile([1.0, 2.0], (MAX_WALLS, 1)), atol=1e-9)
+    every = walls_from_scenecad(polygons, np.eye(4))
+    assert every.shape == (40, 8)
+    np.testing.assert_allclose(every[:, 6:8], np.tile([1.0, 2.0], (40, 1)), atol=1e-9)
+    # The loaders keep the SceneCAD convention's first 32, with a warning naming the file.
+    with caplog.at_level(logging.WARNING, logger="omnipq.data.scan"):
+        walls = cap_walls(every, "scene0000_00.json")
+    np.testing.assert_array_equal(walls, every[:MAX_WALLS])
+    assert "scene0000_00.json: 40 walls, keeping the first 32" in caplog.text
+    caplog.clear()
+    np.testing.assert_array_equal(cap_walls(every[:5], "x.json"), every[:5])
+    assert not caplog.text
 
 
 # ---------------------------------------------------------------- ScanNet (real)

@@ -22,9 +22,16 @@ from omnipq.data.store import read_folder, write_scan
 from omnipq.evaluation.predictions import read_predictions, score_predictions
 from omnipq.semi.refiner import BANK_CHECKPOINT_KEY
 from omnipq.training.checkpoint import load_model_for_inference
-from omnipq.training.data import StepInputStream, load_local_data, split_labelled
+from omnipq.training.data import (
+    StepInputStream,
+    load_local_data,
+    presample,
+    split_labelled,
+    validation_scans,
+)
 from omnipq.training.local import run_train, train_local
 from omnipq.training.predict import evaluate_model, predict_scan, run_eval, run_predict
+from omnipq.viz import _predict_with_checkpoint
 
 
 def write_rooms(
@@ -220,12 +227,16 @@ def test_resume_is_an_exact_continuation(dataset, tmp_path, method, caplog):
 
 
 @pytest.mark.slow
-def test_local_loop_overfits_two_rooms(dataset, tmp_path):
+def test_local_loop_overfits_two_rooms(dataset, tmp_path, capsys):
     config = job(dataset, tmp_path, "supervised", num_steps=60, checkpoint_every=0, eval_every=30)
     config = replace(
         config,
         optim=replace(config.optim, lr=5e-3, decoder_lr=5e-3, grad_clip=1.0),
-        data=replace(config.data, augment=replace(config.data.augment, rotate=False)),
+        # Presampled below the rooms' 1024 points (and above the model's 512): predict and
+        # eval must both see the view the training validated on.
+        data=replace(
+            config.data, augment=replace(config.data.augment, rotate=False), presample_points=800
+        ),
     )
     summary = train_local(config, resume=False, progress=False)
     lines = [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -244,7 +255,7 @@ def test_local_loop_overfits_two_rooms(dataset, tmp_path):
     checkpoint = config.run_dir / "checkpoint.pt"
     model, loaded = load_model_for_inference(checkpoint)
     val = read_folder(str(dataset["val"])).scans
-    direct = evaluate_model(model, val, loaded.model, loaded.eval)
+    direct = evaluate_model(model, validation_scans(val, loaded.data), loaded.model, loaded.eval)
     out = tmp_path / "pred.json"
     run_predict(
         argparse.Namespace(
@@ -258,9 +269,12 @@ def test_local_loop_overfits_two_rooms(dataset, tmp_path):
     predictions = read_predictions(str(out))
     assert set(predictions) == {"val00", "val01"}
     for scan in val:
-        kept = predict_scan(model, scan, loaded.model, loaded.eval)
+        kept = predict_scan(model, presample(scan, 800), loaded.model, loaded.eval)
         assert kept.shape[1] == 9 and (kept[:, 8] > loaded.eval.score_threshold).all()
         np.testing.assert_allclose(predictions[scan.scan_id], kept, rtol=1e-6, atol=1e-6)
+        # omnipq viz --checkpoint draws the same walls
+        drawn = _predict_with_checkpoint(str(checkpoint), scan)
+        np.testing.assert_allclose(drawn, kept, rtol=1e-6, atol=1e-6)
     scored = score_predictions(predictions, str(dataset["val"]), loaded.eval)
     assert (scored.tp, scored.num_pred, scored.num_gt) == (
         direct.tp,
@@ -268,6 +282,15 @@ def test_local_loop_overfits_two_rooms(dataset, tmp_path):
         direct.num_gt,
     )
     assert direct.as_dict()["f1"] == written["final_eval"]["f1"]
+    capsys.readouterr()
+    run_eval(
+        argparse.Namespace(
+            checkpoint=str(checkpoint), data=str(dataset["val"]), score_threshold=None, nms_iou=None
+        )
+    )
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("tp", "num_pred", "num_gt", "f1"):
+        assert printed[key] == written["final_eval"][key], key
 
 
 def _toml_value(value) -> str:

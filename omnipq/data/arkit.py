@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from omnipq.data.pointcloud import load_point_cloud
-from omnipq.data.scan import MAX_WALLS, Scan, ScanError, validate_scan
+from omnipq.data.scan import Scan, ScanError, cap_walls, validate_scan
 
 STUB_MAX_BYTES = 60  # files smaller than this are the release's empty stubs
 Z_LOW_PERCENTILE = 5.0
@@ -85,12 +85,13 @@ def walls_from_boxes(boxes: np.ndarray, points_z: np.ndarray) -> np.ndarray:
     walls[:, 3:6] = normal
     walls[:, 6] = np.maximum(boxes[:, 2], boxes[:, 3])
     walls[:, 7] = z_high - z_low
-    return walls[:MAX_WALLS].astype(np.float32)
+    return walls.astype(np.float32)
 
 
 def walls_from_arkit_annotation(path: str | Path, points_z: np.ndarray) -> np.ndarray:
-    """(G, 8) walls of one annotation file given the scene's (N,) point heights."""
-    return walls_from_boxes(read_wall_boxes(path), points_z)
+    """(G, 8) walls of one annotation file given the scene's (N,) point heights, at most
+    MAX_WALLS (a warning names the file when walls are dropped)."""
+    return cap_walls(walls_from_boxes(read_wall_boxes(path), points_z), str(path))
 
 
 def read_video_to_annotation(csv_path: str | Path) -> dict[str, str]:

@@ -7,14 +7,25 @@ matching lengths) are enforced here and only here, by :func:`validate_scan`.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 WALL_DIM = 8  # [cx, cy, cz, nx, ny, nz, w, h]
 MAX_WALLS = 32  # SceneCAD convention: at most 32 walls per scene
 UNIT_TOLERANCE = 1e-3  # |n| must be 1 within this
 HORIZONTAL_TOLERANCE = 1e-3  # |n_z| must be below this
+
+
+def cap_walls(walls: np.ndarray, source: str) -> np.ndarray:
+    """(G, 8) walls -> the first MAX_WALLS of them, with a warning naming ``source`` when some
+    are dropped: the metric's recall counts only the walls a scan keeps."""
+    if len(walls) > MAX_WALLS:
+        log.warning("%s: %d walls, keeping the first %d (MAX_WALLS)", source, len(walls), MAX_WALLS)
+    return walls[:MAX_WALLS]
 
 
 class ScanError(ValueError):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from omnipq.data.scan import MAX_WALLS, Scan, ScanError, validate_scan
+from omnipq.data.scan import Scan, ScanError, cap_walls, validate_scan
 
 NYU40_WALL = 1
 WALL_MAX_ABS_NZ = 0.2  # |n_z| below: a wall
@@ -155,7 +155,7 @@ def walls_from_scenecad(polygons: list[np.ndarray], axis_alignment: np.ndarray) 
         if np.dot(horizontal[:2], room_center[:2] - center[:2]) < 0:
             horizontal = -horizontal
         walls.append([*center, *horizontal, width, height])
-    return np.asarray(walls[:MAX_WALLS], np.float32).reshape(-1, 8)
+    return np.asarray(walls, np.float32).reshape(-1, 8)
 
 
 def read_scenecad_polygons(path: str | Path) -> list[np.ndarray]:
@@ -172,9 +172,10 @@ def read_scenecad_polygons(path: str | Path) -> list[np.ndarray]:
 
 
 def load_scenecad_json(path: str | Path, axis_alignment: np.ndarray | None = None) -> np.ndarray:
-    """(G, 8) walls of a SceneCAD JSON (``axis_alignment`` default: identity)."""
+    """(G, 8) walls of a SceneCAD JSON (``axis_alignment`` default: identity), at most
+    MAX_WALLS (the SceneCAD convention; a warning names the file when walls are dropped)."""
     alignment = np.eye(4) if axis_alignment is None else axis_alignment
-    return walls_from_scenecad(read_scenecad_polygons(path), alignment)
+    return cap_walls(walls_from_scenecad(read_scenecad_polygons(path), alignment), str(path))
 
 
 def load_labelled_votenet_scan(folder: str | Path, scan_id: str, scenecad_dir: str | Path) -> Scan:

@@ -6,7 +6,9 @@ Protocol (reference_implementations.md, "Evaluation"):
 3. a prediction is a true positive if some GT wall has all four corresponding corners
    within 0.4 m (Euclidean, per corner), in the direct or the mirrored corner order;
    duplicates of one wall all count (standard), or each GT wall at most once (strict);
-4. counts pooled over scenes: P = TP / #pred, R = TP / #GT, F1 = 2PR / (P + R).
+4. counts pooled over scenes: P = TP / #pred, R = TP / #GT walls, F1 = 2PR / (P + R)
+   (walls only, as Omni-PQ; PQ-Transformer's ScanNet recall counted every SceneCAD
+   polygon, floors and ceilings included).
 
 Pure numpy; no I/O.
 """

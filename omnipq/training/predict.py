@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from omnipq.config import EvalConfig, ModelConfig, SemiConfig
+from omnipq.config import EvalConfig, JobConfig, ModelConfig, SemiConfig
 from omnipq.data.batch import collate_scans
 from omnipq.data.scan import Scan
 from omnipq.training.records import EvalResult
@@ -241,33 +241,57 @@ def _read_point_cloud(path: Path) -> Scan:
     return load_point_cloud(str(path))
 
 
+def inference_model(
+    checkpoint: str | Path, weights: str = "auto"
+) -> tuple[nn.Module, JobConfig, str]:
+    """The model ``predict``, ``eval`` and ``viz`` use, as the training's own validation did:
+    ``weights`` ``auto`` takes the EMA teacher when the checkpoint has one.
+
+    Returns:
+        (model in eval mode, its job config, the weights taken: ``student`` | ``teacher``)
+    """
+    from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
+    from omnipq.training.state import resolve_device
+
+    if weights == "auto":
+        weights = "teacher" if checkpoint_has_teacher(checkpoint) else "student"
+    model, config = load_model_for_inference(checkpoint, resolve_device("auto"), weights)
+    return model, config, weights
+
+
+def predict_walls(
+    model: nn.Module, config: JobConfig, scan: Scan, eval_config: EvalConfig
+) -> np.ndarray:
+    """(P, 9) walls of a scan as ``omnipq eval`` scores them: :func:`predict_scan` on the
+    scan presampled as the training presampled its scans, so the model sees the same view."""
+    from omnipq.training.data import presample
+
+    return predict_scan(
+        model, presample(scan, config.data.presample_points), config.model, eval_config
+    )
+
+
 def run_predict(args: argparse.Namespace) -> int:
     """``omnipq predict --checkpoint CK --input PATH --output P.json``."""
     from omnipq.evaluation.predictions import write_predictions
-    from omnipq.training.checkpoint import load_model_for_inference
-    from omnipq.training.state import resolve_device
 
-    model, config = load_model_for_inference(args.checkpoint, resolve_device("auto"))
+    model, config, weights = inference_model(args.checkpoint, getattr(args, "weights", "auto"))
     eval_config = eval_config_from_args(config.eval, args)
     scans = read_input_scans(args.input)
-    predictions = {s.scan_id: predict_scan(model, s, config.model, eval_config) for s in scans}
+    predictions = {s.scan_id: predict_walls(model, config, s, eval_config) for s in scans}
     write_predictions(args.output, predictions)
     total = sum(len(p) for p in predictions.values())
-    print(json.dumps({"output": str(args.output), "num_scans": len(scans), "num_walls": total}))
+    summary = {"output": str(args.output), "num_scans": len(scans), "num_walls": total}
+    print(json.dumps({**summary, "weights": weights}))
     return 0
 
 
 def run_eval(args: argparse.Namespace) -> int:
     """``omnipq eval --checkpoint CK --data DIR``: prints the metric JSON (as ``omnipq score``)."""
     from omnipq.data.store import read_folder
-    from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
     from omnipq.training.data import validation_scans
-    from omnipq.training.state import resolve_device
 
-    weights = getattr(args, "weights", "auto")
-    if weights == "auto":
-        weights = "teacher" if checkpoint_has_teacher(args.checkpoint) else "student"
-    model, config = load_model_for_inference(args.checkpoint, resolve_device("auto"), weights)
+    model, config, weights = inference_model(args.checkpoint, getattr(args, "weights", "auto"))
     eval_config = eval_config_from_args(config.eval, args)
     report = read_folder(args.data)
     if report.errors:
