@@ -285,6 +285,7 @@ def test_pooled_counts_two_scenes_by_hand():
         "s1": np.stack([wall(0, 0), wall(10, 0)]),
         "s2": np.stack([wall(0, 0), wall(0, 10), wall(10, 10, yaw=1.0)]),
         "s3": wall(0, 0)[None],  # no predictions at all: 1 more GT, nothing else
+        "s4": np.zeros((0, 8)),  # a labelled scan without walls: its predictions are all FPs
     }
     pred = {
         # TP on wall 0, a duplicate 0.3 m away along the normal (thin boxes do not overlap,
@@ -298,13 +299,14 @@ def test_pooled_counts_two_scenes_by_hand():
             ]
         ),
         "s2": np.stack([wall(0, 10.2, score=0.95)]),
+        "s4": np.stack([wall(0, 0, score=0.9), wall(0, 5, score=0.2)]),  # 1 kept, 1 dropped
     }
     r = evaluate_layouts(pred, gt, CFG)
-    assert (r.num_pred, r.num_gt, r.tp, r.strict_tp, r.num_scans) == (4, 6, 3, 2, 3)
-    assert r.precision == pytest.approx(3 / 4) and r.recall == pytest.approx(3 / 6)
-    assert r.f1 == pytest.approx(2 * 0.75 * 0.5 / 1.25)
-    assert r.strict_precision == pytest.approx(2 / 4) and r.strict_recall == pytest.approx(2 / 6)
-    assert r.strict_f1 == pytest.approx(2 * 0.5 * (1 / 3) / (0.5 + 1 / 3))
+    assert (r.num_pred, r.num_gt, r.tp, r.strict_tp, r.num_scans) == (5, 6, 3, 2, 4)
+    assert r.precision == pytest.approx(3 / 5) and r.recall == pytest.approx(3 / 6)
+    assert r.f1 == pytest.approx(2 * 0.6 * 0.5 / 1.1)
+    assert r.strict_precision == pytest.approx(2 / 5) and r.strict_recall == pytest.approx(2 / 6)
+    assert r.strict_f1 == pytest.approx(2 * 0.4 * (1 / 3) / (0.4 + 1 / 3))
 
 
 def test_zero_safe_and_unknown_scan():
@@ -368,6 +370,12 @@ def test_run_score_prints_one_json(tmp_path, capsys):
     # A stricter score threshold from the command line drops the 0.8 FP.
     run_score(Namespace(predictions=path, data=data, score_threshold=0.85, nms_iou=None))
     assert json.loads(capsys.readouterr().out)["num_pred"] == 1
+    # Predictions for the folder's unlabelled scan are skipped and counted, not scored.
+    preds["unlabelled"] = np.stack([wall(1, 1, score=0.9)] * 3)
+    path = write_predictions(str(tmp_path / "p2.json"), preds)
+    run_score(Namespace(predictions=path, data=data))
+    out = json.loads(capsys.readouterr().out)
+    assert (out["num_pred"], out["tp"], out["num_unlabelled_skipped"]) == (2, 1, 1)
 
 
 def test_run_score_unknown_scan_is_error(tmp_path):
