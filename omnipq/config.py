@@ -471,7 +471,7 @@ class SynthSpec:
 def load_job(path: str | Path, overrides: list[str]) -> tuple[JobConfig, dict[str, SynthSpec]]:
     """The validated config and the ``[synthesize]`` specs of a job file; ``overrides`` are
     ``--set SECTION.KEY=VALUE`` texts. Both entry points (the local ``omnipq train`` and the
-    Ray ``python -m omnipq.job``) read job files so, so one file runs under either."""
+    Ray ``python -m omnipq.job``) read job files with it, so one file runs under either."""
     path = Path(path)
     try:
         values = tomllib.loads(path.read_text())
