@@ -437,15 +437,21 @@ def config_from_dict(values: dict) -> JobConfig:
     return config
 
 
-def load_config(path: str | Path, overrides: dict | None = None) -> JobConfig:
-    """Read a job TOML file; ``overrides`` (nested dict) win over the file."""
-    path = Path(path)
+def _read_job_file(path: Path) -> dict:
+    """The plain values of a job TOML file; a ConfigError names the file when it is missing
+    or not TOML."""
     try:
-        values = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such job file") from None
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML ({error})") from None
+
+
+def load_config(path: str | Path, overrides: dict | None = None) -> JobConfig:
+    """Read a job TOML file; ``overrides`` (nested dict) win over the file."""
+    path = Path(path)
+    values = _read_job_file(path)
     if overrides:
         values = merge_dicts(values, overrides)
     try:
@@ -473,12 +479,7 @@ def load_job(path: str | Path, overrides: list[str]) -> tuple[JobConfig, dict[st
     ``--set SECTION.KEY=VALUE`` texts. Both entry points (the local ``omnipq train`` and the
     Ray ``python -m omnipq.job``) read job files with it, so one file runs under either."""
     path = Path(path)
-    try:
-        values = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such job file") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    values = _read_job_file(path)
     values = merge_dicts(values, parse_overrides(overrides))
     synth_table = values.pop("synthesize", {})
     unknown = sorted(set(synth_table) - set(SYNTH_KEYS))
