@@ -21,7 +21,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from omnipq.config import ConfigError, JobConfig, load_job
+from omnipq.config import JobConfig, load_job
 from omnipq.data.synth import ensure_synthetic_data
 
 log = logging.getLogger("omnipq.job")
@@ -100,15 +100,15 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         config, specs = load_job(args.config, args.set)
-    except ConfigError as error:
+        config = absolute_local_paths(config)
+        ensure_synthetic_data(config.data, specs)
+        connect_ray(config)
+        from omnipq.distributed.trainer import run_training, write_summary
+
+        summary = run_training(config, evaluate=not args.no_eval)
+    except (ValueError, OSError) as error:  # a bad job file, a missing folder, no scans
         print(f"error: {error}", file=sys.stderr)
         return 2
-    config = absolute_local_paths(config)
-    ensure_synthetic_data(config.data, specs)
-    connect_ray(config)
-    from omnipq.distributed.trainer import run_training, write_summary
-
-    summary = run_training(config, evaluate=not args.no_eval)
     path = write_summary(summary, config)
     print("OMNIPQ_SUMMARY " + json.dumps(summary.as_dict()), flush=True)
     print(f"summary written to {path}", flush=True)

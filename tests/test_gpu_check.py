@@ -25,6 +25,9 @@ def test_gpu_check_runs_on_the_cpu_and_two_identical_runs_agree_bit_for_bit(tmp_
     # The DDP student drove the EMA teacher and the losses stayed finite.
     assert report["ddp"]["backend"] == "gloo"
     assert report["ddp"]["finite"] and report["ddp"]["teacher_moved"]
+    # Resumed from its checkpoint, step 2 is the uninterrupted run's, bit for bit.
+    assert report["resume"]["loss"] == 0.0 and report["resume"]["student_weights"] == 0.0
+    assert report["resume"]["on_device"]
     assert {r["method"] for r in report["speed"]} == set(gpu_check.METHODS)
     assert all(r["step_s"] > 0 for r in report["speed"])
     assert json.loads((tmp_path / "gpu.json").read_text())["ddp"] == report["ddp"]

@@ -24,7 +24,7 @@ from omnipq.data.arkit import (
     read_video_to_annotation,
     walls_from_arkit_annotation,
 )
-from omnipq.data.convert import run_convert
+from omnipq.data.convert import convert_scans, run_convert
 from omnipq.data.pointcloud import estimate_normals, load_point_cloud, write_point_cloud
 from omnipq.data.scan import MAX_WALLS, Scan, ScanError, cap_walls, validate_scan
 from omnipq.data.scannet import (
@@ -407,6 +407,23 @@ def test_convert_arkit_and_pointcloud(shared_data, tmp_path):
     (src / "broken.txt").write_text("1 2\n")
     assert run_convert(_args(format="pointcloud", input=str(src), out=str(out2))) == 0
     assert len(list(out2.glob("*.npz"))) == 4  # 3 ply + 1 npy; broken.txt skipped
+
+
+def test_convert_skips_a_second_input_with_the_same_scan_id(tmp_path):
+    # room.npy and room.ply both become scan "room": the second must not replace the first.
+    rng = np.random.default_rng(2)
+    first, second = rng.normal(size=(50, 3)), rng.normal(size=(60, 3))
+    src = tmp_path / "clouds"
+    src.mkdir()
+    np.save(src / "room.npy", first.astype(np.float32))
+    write_point_cloud(Scan("x", second.astype(np.float32)), src / "room.ply")
+    report = convert_scans("pointcloud", src, str(tmp_path / "out"))
+    assert [Path(p).name for p in report.written] == ["room.npz"]
+    ((source, reason),) = report.skipped
+    assert source == str(src / "room.ply")
+    assert "'room' was already written from" in reason and "room.npy" in reason
+    kept = read_scan(str(tmp_path / "out" / "room.npz"))
+    np.testing.assert_allclose(kept.points, first, atol=1e-6)  # the first input, untouched
 
 
 def test_training_imports_without_open3d_and_its_use_names_the_missing_package():

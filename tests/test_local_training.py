@@ -198,6 +198,8 @@ def test_resume_is_an_exact_continuation(dataset, tmp_path, method, caplog):
     kept = (split.run_dir / "checkpoint.pt").read_bytes()
     train_local(split, resume=True, progress=False, max_steps_this_run=2)
     (split.run_dir / "checkpoint.pt").write_bytes(kept)
+    with open(split.run_dir / "metrics.jsonl", "a") as log_file:  # the crash cut a line short
+        log_file.write('{"kind": "train", "st')
     if method == "qmt_gmf":
         # A synchronous step reads only its own refits: a checkpoint without the bank (as
         # written before banks were kept) resumes exactly all the same, without a warning.
@@ -207,6 +209,10 @@ def test_resume_is_an_exact_continuation(dataset, tmp_path, method, caplog):
     caplog.clear()
     second = train_local(split, resume=True, progress=False)
     assert not [r for r in caplog.records if "holds no" in r.getMessage()]
+    assert any(
+        "metrics.jsonl: line" in r.getMessage() and "not JSON" in r.getMessage()
+        for r in caplog.records
+    )
     assert second["resumed_from"] == 3 and second["steps"] == 6
 
     # The log of the resumed run is the uninterrupted run's: no step twice, none missing.

@@ -94,15 +94,19 @@ def head(s3_server, tmp_path_factory):
     proc.wait(timeout=60)
 
 
-def submit(env: dict, *args: str) -> dict:
-    run = subprocess.run(
-        [str(REPO / "jobs" / "submit.sh"), "jobs/smoke.toml", "--no-eval", *args],
+def run_submit(env: dict, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [str(REPO / "jobs" / "submit.sh"), "jobs/smoke.toml", *args],
         env=dict(env, PYTHON=str(BIN / "python"), RAY=str(BIN / "ray")),
         capture_output=True,
         text=True,
         timeout=600,
         cwd=REPO,
     )
+
+
+def submit(env: dict, *args: str) -> dict:
+    run = run_submit(env, "--no-eval", *args)
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-4000:]
     line = next(x for x in run.stdout.splitlines() if x.startswith("OMNIPQ_SUMMARY "))
     return json.loads(line.removeprefix("OMNIPQ_SUMMARY "))
@@ -157,6 +161,25 @@ def test_submitted_smoke_job_succeeds(head, tmp_path):
     assert len(plotted) >= 10 and plotted <= scraper.names, (
         f"plotted, not exported: {sorted(plotted - scraper.names)}; exported: {exported}"
     )
+
+
+@pytest.mark.s3
+def test_a_missing_val_folder_fails_the_job_before_it_trains(head, tmp_path, s3_bucket):
+    # On S3, so that the job file's [synthesize] table does not generate it.
+    missing = f"s3://{s3_bucket}/no-such-val"
+    run = run_submit(
+        head,
+        "--set",
+        f'run.out_dir="{tmp_path}"',
+        "--set",
+        f'data.train="{tmp_path / "data" / "train"}"',
+        "--set",
+        f'data.val="{missing}"',
+    )
+    assert run.returncode != 0
+    assert f"error: {missing}: folder does not exist" in run.stdout, run.stdout[-4000:]
+    assert "OMNIPQ_SUMMARY" not in run.stdout
+    assert not (tmp_path / "smoke" / "summary.json").exists()
 
 
 @pytest.mark.s3

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import logging
 import os
+import socket
 import zipfile
 
 import numpy as np
@@ -188,6 +189,7 @@ BAD_CASES = {
         "pickled",
     ),
     "domain_not_string": (npz_bytes(points=GOOD.points, domain=np.arange(3)), "'domain'"),
+    "domain_not_utf8": (npz_bytes(points=GOOD.points, domain=np.array(b"\xff")), "not UTF-8"),
     "truncated": (_truncated(), "truncated or corrupt"),
     "corrupt_member": (_corrupt_member(), "truncated or corrupt"),
     "random_bytes": (os.urandom(300), "not an .npz"),
@@ -284,6 +286,22 @@ def test_round_trip_s3_explicit_fs(s3fs_factory, s3_bucket):
     # A second, independent client sees the same object.
     assert_same_scan(scan, read_scan(path, fs=s3fs_factory()))
     assert list_scan_paths(f"s3://{s3_bucket}/ds", fs=fs) == [path]
+
+
+def test_an_unreachable_s3_endpoint_is_a_scan_error_naming_the_file():
+    # botocore's connection errors are not OSErrors; one refused GET must not end a folder read.
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]  # closed again: nothing listens there
+    options = {
+        "key": "k",
+        "secret": "s",
+        "client_kwargs": {"endpoint_url": f"http://127.0.0.1:{port}"},
+        "config_kwargs": {"retries": {"max_attempts": 1}},
+    }
+    with pytest.raises(ScanError, match=r"s3://scans/room\.npz: cannot read file") as info:
+        read_scan("s3://scans/room.npz", storage_options=options)
+    assert "EndpointConnectionError" in info.value.problem
 
 
 @pytest.mark.s3

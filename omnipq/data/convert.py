@@ -133,16 +133,26 @@ def convert_scans(
                 (str(p), lambda p=p: load_point_cloud(p)) for p in _point_cloud_files(input_path)
             )
     report = ConvertReport()
+    written_from: dict[str, str] = {}  # scan id -> the source it was written from
     for source, load in scans:
         try:
             scan = load()
+            if scan.scan_id in written_from:
+                # Two inputs with one id (room.ply beside room.npy, two clouds of one ARKit
+                # video) would land on one .npz: the second would silently replace the first.
+                raise ScanError(
+                    source,
+                    f"scan id {scan.scan_id!r} was already written from "
+                    f"{written_from[scan.scan_id]}",
+                )
             if normals:
                 scan = validate_scan(ensure_normals(scan))
             report.written.append(write_scan(scan, out))
-        except (ScanError, OSError, ValueError) as error:
+        except Exception as error:  # noqa: BLE001 - one bad input never ends a conversion
             log.warning("skipping %s: %s", source, error)
             report.skipped.append((source, str(error)))
             continue
+        written_from[scan.scan_id] = source
         report.num_unlabelled += int(not scan.is_labelled)
     return report
 

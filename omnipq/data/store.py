@@ -20,7 +20,6 @@ import io
 import logging
 import os
 import posixpath
-import tempfile
 import zipfile
 from collections import Counter
 from collections.abc import Iterator
@@ -31,6 +30,7 @@ import fsspec
 import numpy as np
 from fsspec.implementations.local import LocalFileSystem
 
+from omnipq.atomic import write_atomically
 from omnipq.data.scan import Scan, ScanError, validate_scan
 
 log = logging.getLogger(__name__)
@@ -131,7 +131,12 @@ def _decode_domain(value: np.ndarray, source: str) -> str:
             source, f"'domain' has shape {value.shape} dtype {value.dtype}, expected a 0-d string"
         )
     item = value.item()
-    return item.decode() if isinstance(item, bytes) else str(item)
+    if not isinstance(item, bytes):
+        return str(item)
+    try:
+        return item.decode()
+    except UnicodeDecodeError as err:
+        raise ScanError(source, f"'domain' is not UTF-8 text ({err})") from err
 
 
 def decode_scan(data: bytes, source: str, scan_id: str | None = None) -> Scan:
@@ -197,6 +202,8 @@ def read_scan(
         raise ScanError(source, "file not found") from err
     except OSError as err:
         raise ScanError(source, f"cannot read file ({err})") from err
+    except Exception as err:  # a remote store's own errors (botocore's are not OSErrors)
+        raise ScanError(source, f"cannot read file ({type(err).__name__}: {err})") from err
     return decode_scan(data, source)
 
 
@@ -216,16 +223,7 @@ def write_scan(
     _check_scan_id(scan.scan_id, _display_path(fs, path))
     data = encode_scan(scan)
     if _is_local(fs):
-        os.makedirs(inner_folder, exist_ok=True)
-        handle, tmp = tempfile.mkstemp(prefix=f".{scan.scan_id}.", suffix=".tmp", dir=inner_folder)
-        try:
-            with os.fdopen(handle, "wb") as out:
-                out.write(data)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        write_atomically(path, lambda out: out.write(data))
     else:
         fs.pipe_file(path, data)
     return _display_path(fs, path)

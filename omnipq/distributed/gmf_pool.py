@@ -18,6 +18,7 @@ actor calls the pure ``refine_request``; the pool only schedules:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Sequence
@@ -144,6 +145,10 @@ class GmfActorPool:
             return
         self.stats.actor_deaths += 1
         log.warning("GMF actor %d died; starting a replacement", item.actor_index)
+        # An actor only unreachable for a while (ActorUnavailableError) would live on beside
+        # its replacement and keep its CPU: end it for good first.
+        with contextlib.suppress(Exception):
+            ray.kill(item.actor, no_restart=True)
         self.actors[item.actor_index] = self._spawn()
 
     def poll(self, timeout_s: float = 0.0) -> list:

@@ -26,6 +26,7 @@ import ray
 import ray.train
 import ray.train.torch
 
+from omnipq.atomic import write_text_atomically
 from omnipq.config import JobConfig, config_to_dict, has_teacher, uses_gmf, uses_unlabelled
 from omnipq.distributed.data import (
     LABELLED,
@@ -590,6 +591,10 @@ def run_training(
             training (small pools only): the steps then run without data tasks beside them,
             which is how the benchmark isolates the cost of distribution.
     """
+    if evaluate and config.data.val:
+        from omnipq.data.store import list_scan_paths
+
+        list_scan_paths(config.data.val)  # a missing val folder fails now, not after the fit
     ledger = RunLedger.options(
         name=f"omnipq-ledger-{config.run.name}-{uuid.uuid4().hex[:8]}"
     ).remote()
@@ -649,6 +654,6 @@ def _checkpoint_uri(config: JobConfig, checkpoint) -> str:
 def write_summary(summary: RunSummary, config: JobConfig) -> Path:
     """``<run_dir>/summary.json`` (with the job config beside the results)."""
     path = config.run_dir / "summary.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({**summary.as_dict(), "config": config_to_dict(config)}, indent=2))
+    summary_json = json.dumps({**summary.as_dict(), "config": config_to_dict(config)}, indent=2)
+    write_text_atomically(path, summary_json)
     return path

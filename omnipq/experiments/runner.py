@@ -14,6 +14,7 @@ import time
 from collections.abc import Iterable
 from pathlib import Path
 
+from omnipq.atomic import write_text_atomically
 from omnipq.config import config_to_dict, load_config
 from omnipq.experiments.grid import (
     PRETRAIN_WEIGHTS,
@@ -56,10 +57,8 @@ def run_cell(cell: Cell, spec: GridSpec, folders: dict[str, str], out: Path) -> 
         "wall_seconds": time.time() - started,
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
-    path = out / cell.name / "result.json"
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2, default=float))
-    tmp.replace(path)
+    text = json.dumps(result, indent=2, default=float)
+    write_text_atomically(out / cell.name / "result.json", text)
     if cell.setting != "pretrain":
         evaluate_student(out / cell.name)
     return result
@@ -146,10 +145,7 @@ def evaluate_student(cell_dir: Path) -> dict | None:
     model, config = load_model_for_inference(checkpoint, "cpu", "student")
     scans = validation_scans(read_folder(config.data.val).scans, config.data)
     result = evaluate_model(model, scans, config.model, config.eval).as_dict()
-    path = cell_dir / STUDENT_EVAL
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(path)
+    write_text_atomically(cell_dir / STUDENT_EVAL, json.dumps(result, indent=2))
     return result
 
 

@@ -10,6 +10,7 @@ import json
 import statistics
 from pathlib import Path
 
+from omnipq.atomic import write_text_atomically
 from omnipq.experiments.grid import MATCHED_CONTROLS, STUDENT_EVAL, GridSpec
 
 
@@ -405,8 +406,8 @@ def plot_fractions(table: dict, spec: GridSpec, path: Path) -> None:
 def write_summary(out: Path, spec: GridSpec, results_dir: Path) -> dict:
     table = summarize(load_results(out), spec)
     results_dir.mkdir(parents=True, exist_ok=True)
-    (results_dir / "semi.json").write_text(json.dumps(table, indent=2))
-    (results_dir / "semi.md").write_text(markdown_tables(table, spec))
+    write_text_atomically(results_dir / "semi.json", json.dumps(table, indent=2))
+    write_text_atomically(results_dir / "semi.md", markdown_tables(table, spec))
     if table["fractions"]:
         plot_fractions(table, spec, results_dir / "semi_f1_vs_fraction.png")
     return table

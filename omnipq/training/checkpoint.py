@@ -6,12 +6,12 @@ A checkpoint holds only tensors and primitive containers, so it is read with
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from omnipq.atomic import write_atomically
 from omnipq.config import ConfigError, JobConfig, config_from_dict, config_to_dict
 from omnipq.training.state import TrainState, capture_rng_state, restore_rng_state
 
@@ -63,32 +63,7 @@ def export_weights(checkpoint: str | Path, path: str | Path) -> None:
 
 
 def _write_atomically(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_folder(path.parent)
-
-
-def _fsync_folder(folder: Path) -> None:
-    # Makes the rename itself durable; not possible on every platform.
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    write_atomically(path, lambda f: torch.save(payload, f))
 
 
 def read_checkpoint(path: str | Path, map_location: torch.device | str = "cpu") -> dict:
@@ -136,8 +111,10 @@ def load_checkpoint(path: str | Path, state: TrainState) -> dict:
         model config or method.
     """
     path = Path(path)
-    device = next(state.student_module.parameters()).device
-    payload = read_checkpoint(path, map_location=device)
+    # Read onto the CPU whatever the model's device: the RNG states and the GMF bank become
+    # numpy arrays and CPU generator states, which a CUDA tensor cannot; load_state_dict
+    # copies weights and optimizer moments onto the parameters' device.
+    payload = read_checkpoint(path, map_location="cpu")
     if payload.get("weights_only"):
         raise CheckpointError(
             path,

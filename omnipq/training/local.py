@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from omnipq.atomic import write_text_atomically
 from omnipq.config import JobConfig, load_job, uses_gmf
 from omnipq.data.synth import ensure_synthetic_data
 from omnipq.monitoring.sink import MetricsSink, NullSink
@@ -59,20 +60,23 @@ def _drop_lines_after(path: Path, step: int) -> int:
     """Keep the log a resume from ``step``'s checkpoint would have written: the train lines
     of steps before ``step`` and the eval lines up to it (a step's eval is written before its
     checkpoint). Lines past it came from a run that stopped between checkpoints; the resumed
-    run logs those steps again. Returns how many lines were dropped."""
+    run logs those steps again. A line that is not JSON (a write cut short by a crash or a
+    full disk) is dropped with a warning. Returns how many lines were dropped."""
     if not path.exists():
         return 0
     lines = path.read_text().splitlines()
     kept = []
-    for line in lines:
-        record = json.loads(line)
+    for number, line in enumerate(lines, 1):
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            log.warning("%s: line %d is not JSON (a write cut short?); dropped", path, number)
+            continue
         last = step - 1 if record.get("kind") == "train" else step
         if record.get("step", -1) <= last:
             kept.append(line)
     if len(kept) < len(lines):
-        temporary = path.with_suffix(".jsonl.tmp")
-        temporary.write_text("".join(x + "\n" for x in kept))
-        temporary.replace(path)
+        write_text_atomically(path, "".join(x + "\n" for x in kept))
     return len(lines) - len(kept)
 
 
@@ -296,7 +300,7 @@ def train_local(
         summary["final_eval"] = None if result is None else result.as_dict()
         if result is not None:
             _write_line(metrics_path, {"kind": "eval", "step": state.step, **result.as_dict()})
-    (run_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
+    write_text_atomically(run_dir / "metrics.json", json.dumps(summary, indent=2))
     return summary
 
 
