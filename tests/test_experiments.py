@@ -189,6 +189,19 @@ def test_lock_of_a_killed_sitting_is_taken_over(tmp_path):
     assert not (folder / "running.lock").exists()
 
 
+def test_a_table_cell_is_the_median_over_seeds_and_half_their_range():
+    # Three skewed seeds tell a median (30) from a mean (40).
+    spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
+    table = summarize(
+        [
+            cell_result("semi", "supervised", 0.1, seed, f1, "", strict_f1=f1 / 2)
+            for seed, f1 in enumerate((0.2, 0.7, 0.3))
+        ],
+        spec,
+    )
+    assert "| 10 % | 30.0 ± 25.0 (n=3) |" in markdown_tables(table, spec)
+
+
 def test_summary_groups_f1_by_row_and_method():
     spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from scipy import stats
+from scipy import optimize, special, stats
 
 from omnipq.config import SemiConfig
 from omnipq.evaluation.metric import corner_distance_matrix
@@ -128,6 +128,51 @@ def test_weighted_mle_equals_scipy_with_binary_weights():
         assert rate[i].item() == pytest.approx(1 / scale, rel=1e-5)
 
 
+def _gamma_mle_brentq(x: np.ndarray, w: np.ndarray) -> tuple[float, float]:
+    """Weighted gamma MLE in float64: ``log a - digamma(a) = log(mean) - mean(log x)`` solved
+    by scipy's bracketing root finder (independent of the Newton iteration under test)."""
+    mean = (w * x).sum() / w.sum()
+    s = np.log(mean) - (w * np.log(x)).sum() / w.sum()
+    shape = optimize.brentq(lambda a: np.log(a) - special.digamma(a) - s, 1e-4, 1e5, xtol=1e-14)
+    return shape, shape / mean
+
+
+def test_weighted_mle_equals_a_root_finder_with_fractional_weights():
+    # EM's M-step weighs every value by a responsibility in (0, 1), not by 0 or 1.
+    rng = np.random.default_rng(4)
+    x = rng.gamma(
+        shape=rng.uniform(0.3, 8, (5, 1)), scale=rng.uniform(0.1, 3, (5, 1)), size=(5, 400)
+    )
+    w = rng.beta(0.5, 0.5, (5, 400))
+    shape, rate = weighted_gamma_mle(torch.tensor(x), torch.tensor(w))
+    for i in range(5):
+        a, b = _gamma_mle_brentq(x[i], w[i])
+        assert shape[i].item() == pytest.approx(a, rel=1e-9)
+        assert rate[i].item() == pytest.approx(b, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    "a0, b0, a1, b1",
+    [(2.0, 30.0, 4.0, 2.5), (2.0, 10.0, 1.5, 1.0), (3.0, 20.0, 0.7, 0.5)],
+    ids=["separated", "overlapping", "background-shape-below-1"],
+)
+def test_em_converges_to_a_fixed_point_of_the_em_map(a0, b0, a1, b1):
+    # One EM step computed independently (scipy densities, brentq M-step) from the returned
+    # parameters gives them back: the fit is a stationary point of the mixture likelihood.
+    rng = np.random.default_rng(5)
+    x = np.concatenate([rng.gamma(a0, 1 / b0, 2000), rng.gamma(a1, 1 / b1, 3000)])
+    fit = fit_gamma_mixture(torch.tensor(x)[None], max_iter=5000, tol=1e-14)
+    assert fit.valid.item() and fit.converged.item()
+    a, b, w = (t[0].numpy() for t in (fit.shape, fit.rate, fit.weight))
+    density = np.stack([w[k] * stats.gamma.pdf(x, a[k], scale=1 / b[k]) for k in range(2)])
+    responsibility = density / density.sum(0)
+    for k in range(2):
+        shape, rate = _gamma_mle_brentq(x, responsibility[k])
+        assert shape == pytest.approx(a[k], rel=1e-6)
+        assert rate == pytest.approx(b[k], rel=1e-6)
+        assert responsibility[k].mean() == pytest.approx(w[k], abs=1e-6)
+
+
 def _two_gamma_sample(rng, n0=3000, n1=7000, a0=2.0, b0=30.0, a1=4.0, b1=2.5):
     x0 = rng.gamma(a0, 1 / b0, n0)
     x1 = rng.gamma(a1, 1 / b1, n1)
@@ -203,6 +248,59 @@ def test_threshold_lies_between_the_modes_where_densities_cross():
     # Most of the belongs component is kept, most of the background is not.
     assert keep[0, : len(x0)].float().mean() > 0.95
     assert keep[0, len(x0) :].float().mean() < 0.05
+
+
+def _row(*values: float) -> torch.Tensor:
+    return torch.tensor([values], dtype=torch.float64)
+
+
+def _fit(a0, b0, w0, a1, b1) -> GammaMixtureFit:
+    """A hand-set mixture (component 0 the quad's) as :func:`fit_gamma_mixture` returns one."""
+    return GammaMixtureFit(
+        shape=_row(a0, a1),
+        rate=_row(b0, b1),
+        weight=_row(w0, 1 - w0),
+        log_likelihood=torch.zeros(1, dtype=torch.float64),
+        num_iter=torch.zeros(1, dtype=torch.long),
+        converged=torch.ones(1, dtype=torch.bool),
+        valid=torch.ones(1, dtype=torch.bool),
+    )
+
+
+def _weighted_densities(fit: GammaMixtureFit, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a, b, w = (t[0].numpy() for t in (fit.shape, fit.rate, fit.weight))
+    return tuple(w[k] * stats.gamma.pdf(x, a[k], scale=1 / b[k]) for k in range(2))
+
+
+def test_threshold_is_clamped_to_a_mean_where_the_densities_do_not_cross_between_them():
+    # A rare quad component that loses even at its own mean (0.1): the threshold is mean_0.
+    losing = _fit(2.0, 20.0, 0.01, 1.0, 2.0)
+    d0, d1 = _weighted_densities(losing, np.array([0.1]))
+    assert d0[0] < d1[0]
+    assert mixture_threshold(losing).item() == pytest.approx(0.1, rel=1e-12)
+    # A rare, narrow background that the quad component still beats at its mean (2.0): the
+    # threshold is mean_1.
+    winning = _fit(1.0, 1.0, 0.99, 50.0, 25.0)
+    d0, d1 = _weighted_densities(winning, np.array([2.0]))
+    assert d0[0] > d1[0]
+    assert mixture_threshold(winning).item() == pytest.approx(2.0, rel=1e-12)
+
+
+def test_keep_rule_keeps_the_closest_points_when_the_background_density_diverges_at_zero():
+    # Background shape 0.5: its density grows without bound towards 0, so the literal
+    # per-point rule would drop the points nearest the quad; the crossing threshold keeps
+    # every value up to it, and agrees with the literal rule between the two means.
+    fit = _fit(3.0, 100.0, 0.3, 0.5, 1.0)  # means 0.03 and 0.5
+    x = np.geomspace(1e-7, 3.0, 2000)
+    keep = mixture_keep_mask(fit, torch.tensor(x)[None])[0].numpy()
+    d0, d1 = _weighted_densities(fit, x)
+    literal = d0 >= d1
+    threshold = mixture_threshold(fit).item()
+    assert 0.03 < threshold < 0.5
+    np.testing.assert_array_equal(keep, x <= threshold)
+    assert not literal[0] and keep[x <= 0.03].all()  # the literal rule drops 1e-7
+    between = (x > 0.03) & (x < 0.5)
+    np.testing.assert_array_equal(keep[between], literal[between])
 
 
 def test_degenerate_inputs_never_nan():
@@ -345,8 +443,54 @@ def test_refine_quads_flags_an_empty_neighbourhood():
         quad,
         SemiConfig(),
     )
-    assert not result.valid.item()  # fewer than gmf_min_points = 300 kept
+    # Invalid for the reason it should be: fewer than gmf_min_points kept.
+    assert result.num_kept.item() < SemiConfig().gmf_min_points
+    assert not result.valid.item()
     assert torch.isfinite(result.quads).all()
+
+
+@pytest.mark.parametrize("rule", ["quantile", "extent"])
+def test_refit_follows_a_rigid_motion_of_the_scene_and_ignores_the_quads_normal_sign(rule):
+    # A turn about z plus a shift applied to points, normals and the teacher quad moves the
+    # refined quad the same way (the metric and both size rules are rigid-motion
+    # invariant); the teacher quad's normal reversed gives the same quad, reversed.
+    rng = np.random.default_rng(11)
+    points, normals = _room_points(rng)
+    quad = TRUE_WALL.copy()
+    quad[[0, 1, 6]] = 0.08, 0.3, 3.0
+    quad[3:5] = np.cos(0.1), np.sin(0.1)
+    turn, shift = 0.7, np.array([1.5, -2.0, 0.3])
+    rotation = np.array(
+        [[np.cos(turn), -np.sin(turn), 0], [np.sin(turn), np.cos(turn), 0], [0, 0, 1]]
+    )
+
+    def moved(q):
+        return np.concatenate([rotation @ q[:3] + shift, rotation @ q[3:6], q[6:]])
+
+    config = SemiConfig(gmf_size_rule=rule)
+
+    def refit(p, n, q):
+        result = refine_quads(
+            torch.tensor(p)[None],
+            torch.tensor(n)[None],
+            None,
+            torch.tensor(q)[None],
+            config,
+            torch.Generator().manual_seed(0),
+        )
+        assert result.valid.item()
+        return result.quads[0].numpy(), result.num_kept.item()
+
+    base, kept = refit(points, normals, quad)
+    after, kept_after = refit(points @ rotation.T + shift, normals @ rotation.T, moved(quad))
+    assert kept_after == kept > 1000
+    np.testing.assert_allclose(after, moved(base), atol=1e-9)
+    reversed_quad = quad.copy()
+    reversed_quad[3:6] *= -1
+    flipped, kept_flipped = refit(points, normals, reversed_quad)
+    assert kept_flipped == kept
+    np.testing.assert_allclose(flipped[3:6], -base[3:6], atol=1e-12)
+    np.testing.assert_allclose(flipped[[0, 1, 2, 6, 7]], base[[0, 1, 2, 6, 7]], atol=1e-12)
 
 
 def _hemisphere_metric_total(points, normals, quad):
@@ -688,8 +832,11 @@ def test_extent_rule_is_not_biased_by_uneven_coverage():
     args = torch.tensor(points), torch.tensor(normals), keep, quad
     extent = extent_quads_from_points(*args)[0].numpy()
     paper = refine_quads_from_points(*args, 16, torch.Generator().manual_seed(0))[0].numpy()
-    # The 2 % trimmed at each end cost more length on the sparse side: 0.08 m off centre.
-    assert abs(extent[1]) < 0.1 and abs(extent[6] - 4.0) < 0.3
+    # The 2 % trimmed at each end: 100 of the 5000 points, 0.05 m of the dense end (2000 per
+    # m) and 0.2 m of the sparse one (500 per m), so it spans y in [-1.95, 1.8]. Tolerances:
+    # about 3 s.d. of the 2 % order statistics (0.005 m dense, 0.02 m sparse).
+    assert extent[6] == pytest.approx(3.75, abs=0.07)
+    assert extent[1] == pytest.approx(-0.075, abs=0.035)
     assert abs(paper[1]) > 0.5  # the mean is pulled 0.6 m to the dense half
 
 

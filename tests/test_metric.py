@@ -1,5 +1,5 @@
-"""The layout metric: IoU against closed forms and Monte Carlo, NMS, matching, pooled F1,
-the predictions file and ``omnipq score``."""
+"""The layout metric: IoU against closed forms and scipy's half-space intersection, NMS,
+matching, pooled F1, the predictions file and ``omnipq score``."""
 
 from __future__ import annotations
 
@@ -72,33 +72,46 @@ def test_iou_identity_flip_and_disjoint():
     np.testing.assert_allclose(iou, [[1.0, 1.0, 0.0, 0.0]], atol=1e-12)
 
 
-def _monte_carlo_iou(a, b, thickness, rng, num=400_000):
-    """Independent estimate: sample a's box uniformly, test membership in b by projection."""
+def _scipy_iou(a, b, thickness):
+    """Independent exact reference: the footprints' intersection from scipy's half-space
+    intersection (interior point by linear programming), its area by ConvexHull, times the
+    height overlap."""
+    from scipy.optimize import linprog
+    from scipy.spatial import ConvexHull, HalfspaceIntersection
 
-    def frame(q):
+    def halfspaces(q):  # rows [A | b] with A p + b <= 0 inside the footprint
         n = np.array([q[3], q[4]]) / np.hypot(q[3], q[4])
-        return n, np.array([n[1], -n[0]])
+        t = np.array([n[1], -n[0]])
+        rows = []
+        for axis, half in ((t, q[6] / 2), (n, thickness / 2)):
+            for sign in (1.0, -1.0):
+                rows.append([*(sign * axis), -sign * axis @ q[:2] - half])
+        return np.array(rows)
 
-    na, ta = frame(a)
-    u = rng.uniform(-0.5, 0.5, size=(num, 3))
-    xy = a[None, :2] + u[:, :1] * a[6] * ta + u[:, 1:2] * thickness * na
-    z = a[2] + u[:, 2] * a[7]
-    nb, tb = frame(b)
-    rel = xy - b[:2]
-    inside = (
-        (np.abs(rel @ tb) <= b[6] / 2)
-        & (np.abs(rel @ nb) <= thickness / 2)
-        & (np.abs(z - b[2]) <= b[7] / 2)
+    h = np.concatenate([halfspaces(a), halfspaces(b)])
+    norms = np.linalg.norm(h[:, :2], axis=1)
+    # Chebyshev centre: maximise r subject to A p + r |A_i| <= -b.
+    lp = linprog(
+        [0, 0, -1],
+        A_ub=np.c_[h[:, :2], norms],
+        b_ub=-h[:, 2],
+        bounds=[(None, None)] * 2 + [(0, None)],
     )
+    z_overlap = max(
+        0.0, min(a[2] + a[7] / 2, b[2] + b[7] / 2) - max(a[2] - a[7] / 2, b[2] - b[7] / 2)
+    )
+    if lp.x[2] <= 1e-12 or z_overlap == 0:
+        return 0.0
+    corners = HalfspaceIntersection(h, lp.x[:2]).intersections
+    inter = ConvexHull(corners).volume * z_overlap
     va, vb = a[6] * thickness * a[7], b[6] * thickness * b[7]
-    inter = va * inside.mean()
     return inter / (va + vb - inter)
 
 
 @pytest.mark.parametrize("thickness", [0.1, 0.8])
-def test_iou_rotated_matches_monte_carlo(thickness):
+def test_iou_rotated_matches_scipy_half_space_intersection(thickness):
     rng = np.random.default_rng(7)
-    for _ in range(6):
+    for _ in range(20):
         a = wall(0, 0, yaw=rng.uniform(0, 2 * np.pi), w=rng.uniform(1, 3), h=2.0)
         b = wall(
             *rng.uniform(-0.3 * thickness, 0.3 * thickness, size=2),
@@ -109,7 +122,7 @@ def test_iou_rotated_matches_monte_carlo(thickness):
         )
         exact = wall_box_iou(a[None], b[None], thickness)[0, 0]
         assert exact > 0.01
-        np.testing.assert_allclose(exact, _monte_carlo_iou(a, b, thickness, rng), atol=0.01)
+        np.testing.assert_allclose(exact, _scipy_iou(a, b, thickness), rtol=1e-9)
         # Symmetric.
         np.testing.assert_allclose(exact, wall_box_iou(b[None], a[None], thickness)[0, 0])
 
@@ -235,6 +248,21 @@ def test_mirrored_normal_accepted():
     assert direct == pytest.approx(3.0)
     assert match_walls(pred, gt, 0.4).tolist() == [True]
     assert match_walls_strict(pred, gt, 0.4).tolist() == [True]
+
+
+def test_a_tilted_or_unnormalised_predicted_normal_is_read_as_its_horizontal_direction():
+    # `omnipq score` reads normals from any file: (0.6 cos, 0.6 sin, 0.8) and twice the unit
+    # normal both name the wall of the horizontal unit normal (cos, sin, 0).
+    rng = np.random.default_rng(3)
+    gt = np.stack([wall(*rng.normal(size=2), yaw=rng.uniform(0, 6.3)) for _ in range(4)])
+    pred = np.stack([wall(*rng.normal(size=2), yaw=rng.uniform(0, 6.3)) for _ in range(5)])
+    unit = corner_distance_matrix(pred, gt)
+    for scale, tilt in ((0.6, 0.8), (2.0, 0.0), (0.01, -3.0)):
+        odd = pred.copy()
+        odd[:, 3:5] *= scale
+        odd[:, 5] = tilt
+        np.testing.assert_allclose(corner_distance_matrix(odd, gt), unit, rtol=1e-12)
+    np.testing.assert_allclose(np.diag(corner_distance_matrix(gt, gt)), 0.0, atol=1e-12)
 
 
 def test_duplicates_count_standard_not_strict():

@@ -158,12 +158,21 @@ def test_gradient_reaches_only_the_student():
     assert not loss.mean_distance.requires_grad
 
 
-def test_gradient_finite_for_identical_sets():
+def test_gradient_is_zero_for_identical_sets():
+    # Identical sets are Eq. (3)'s minimum: the centre and size gradients are 0 (the norm at
+    # coincident centres takes the subgradient 0, not NaN). The normal's |1 - n.n'| term may
+    # push along n itself (its subgradient at 0), which a unit normal cannot follow: the
+    # gradient has no component along the unit circle.
     g = torch.Generator().manual_seed(7)
     pred = _random_prediction(g, 1, 4)
     student = QuadPrediction(*(t.clone().requires_grad_() for t in pred))
     consistency_loss(student, pred).total.backward()
-    assert torch.isfinite(student.center.grad).all()
+    for name in ("center", "size"):
+        grad = getattr(student, name).grad
+        assert torch.equal(grad, torch.zeros_like(grad)), name
+    n, grad = pred.normal, student.normal.grad
+    tangential = grad - (grad * n).sum(-1, keepdim=True) * n
+    assert tangential.abs().max() < 1e-12
 
 
 def test_empty_scene_mask_is_zero_with_graph():

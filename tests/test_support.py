@@ -231,7 +231,8 @@ def test_the_eval_filter_drops_quads_off_the_walls_and_keeps_the_walls():
         view = sample_scan(scan, 4096, PREDICT_SEED)
         kept = drop_unsupported(view, quads, config)
         assert np.array_equal(drop_unsupported(view, quads, EvalConfig()), quads)
-        on_walls = np.isin(kept[:, :8], quads[: len(walls), :8]).all(1)
+        # Row membership: each kept quad is one of the walls, all eight values at once.
+        on_walls = (kept[:, None, :8] == quads[None, : len(walls), :8]).all(-1).any(1)
         assert on_walls.all(), "a quad 1 m off every wall passed"
         kept_walls += len(kept)
         total_walls += len(walls)

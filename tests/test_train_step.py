@@ -141,9 +141,9 @@ def test_every_method_runs_with_finite_metrics(method):
         # an untrained teacher has quads above 0.1 in every scene; sync mode misses nothing
         assert metrics.pseudo_labels_requested == 2
         assert metrics.pseudo_labels_missed == 0
-        assert 0 <= metrics.pseudo_labels_accepted <= 2
-        if len(bank):
-            assert metrics.gmf > 0
+        # and the refits of these seeded rooms pass (2 of 2 here): the GMF term is real.
+        assert 1 <= metrics.pseudo_labels_accepted <= 2 and len(bank) >= 1
+        assert metrics.gmf > 0
     else:
         assert metrics.pseudo_labels_requested == 0 and metrics.gmf == 0
     if method in ("qmt", "qmt_gmf"):
