@@ -25,6 +25,7 @@ from pathlib import Path
 import ray
 import ray.train
 import ray.train.torch
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from omnipq.atomic import write_text_atomically
 from omnipq.config import JobConfig, config_to_dict, has_teacher, uses_gmf, uses_unlabelled
@@ -595,8 +596,13 @@ def run_training(
         from omnipq.data.store import list_scan_paths
 
         list_scan_paths(config.data.val)  # a missing val folder fails now, not after the fit
+    # On the driver's node, whose loss ends the job anyway: placed elsewhere, the loss of a
+    # worker node would take the ledger with it and fail every later restart.
     ledger = RunLedger.options(
-        name=f"omnipq-ledger-{config.run.name}-{uuid.uuid4().hex[:8]}"
+        name=f"omnipq-ledger-{config.run.name}-{uuid.uuid4().hex[:8]}",
+        scheduling_strategy=NodeAffinitySchedulingStrategy(
+            ray.get_runtime_context().get_node_id(), soft=False
+        ),
     ).remote()
     if on_ledger is not None:
         on_ledger(ledger)
