@@ -98,17 +98,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-eval", action="store_true", help="skip the evaluation on data.val")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from omnipq.distributed.trainer import check_inputs, run_training, write_summary
+
+    # Bad input ends the job here with one line; what fails later (in training, in the
+    # evaluation) keeps its traceback.
     try:
         config, specs = load_job(args.config, args.set)
         config = absolute_local_paths(config)
         ensure_synthetic_data(config.data, specs)
-        connect_ray(config)
-        from omnipq.distributed.trainer import run_training, write_summary
-
-        summary = run_training(config, evaluate=not args.no_eval)
+        check_inputs(config, evaluate=not args.no_eval)
     except (ValueError, OSError) as error:  # a bad job file, a missing folder, no scans
         print(f"error: {error}", file=sys.stderr)
         return 2
+    connect_ray(config)
+    summary = run_training(config, evaluate=not args.no_eval)
     path = write_summary(summary, config)
     print("OMNIPQ_SUMMARY " + json.dumps(summary.as_dict()), flush=True)
     print(f"summary written to {path}", flush=True)

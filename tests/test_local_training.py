@@ -232,6 +232,24 @@ def test_resume_is_an_exact_continuation(dataset, tmp_path, method, caplog):
     assert summary["final_eval"] == second["final_eval"]
 
 
+def test_the_resumed_log_keeps_whole_lines_only(tmp_path, caplog):
+    from omnipq.training.local import _drop_lines_after
+
+    path = tmp_path / "metrics.jsonl"
+    train = [json.dumps({"kind": "train", "step": s}) for s in range(3)]
+    # A whole record without its newline (the crash came between the two writes): kept,
+    # and ended, so that the resumed run's next line does not join it.
+    path.write_text("\n".join(train))
+    assert _drop_lines_after(path, 3) == 0
+    assert path.read_text() == "".join(x + "\n" for x in train)
+    # A record cut short: dropped, with a warning naming the file and the line.
+    path.write_text("".join(x + "\n" for x in train) + '{"kind": "tr')
+    with caplog.at_level("WARNING", logger="omnipq.training.local"):
+        assert _drop_lines_after(path, 2) == 2  # step 2's line (past the checkpoint), the cut one
+    assert path.read_text() == "".join(x + "\n" for x in train[:2])
+    assert f"{path}: line 4 is not JSON" in caplog.text
+
+
 @pytest.mark.slow
 def test_local_loop_overfits_two_rooms(dataset, tmp_path, capsys):
     config = job(dataset, tmp_path, "supervised", num_steps=60, checkpoint_every=0, eval_every=30)

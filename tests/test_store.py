@@ -288,8 +288,10 @@ def test_round_trip_s3_explicit_fs(s3fs_factory, s3_bucket):
     assert list_scan_paths(f"s3://{s3_bucket}/ds", fs=fs) == [path]
 
 
-def test_an_unreachable_s3_endpoint_is_a_scan_error_naming_the_file():
+def test_an_unreachable_s3_endpoint_is_a_scan_error_naming_the_file(monkeypatch):
     # botocore's connection errors are not OSErrors; one refused GET must not end a folder read.
+    for proxy in ("HTTP_PROXY", "HTTPS_PROXY", "http_proxy", "https_proxy"):
+        monkeypatch.delenv(proxy, raising=False)  # a proxy would answer instead
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]  # closed again: nothing listens there

@@ -114,11 +114,11 @@ def test_transformed_points_lie_on_transformed_walls(flips):
         # would give (0,1,0) -> (0,1,0).
         (SceneTransform(flip_x=True, angle=math.pi / 2), (1, 0, 0), (0, -1, 0)),
         (SceneTransform(flip_y=True, angle=math.pi / 2), (0, 1, 0), (1, 0, 0)),
-        # The scale last, on everything: 2 * R(90) (1, 2, 3) = (-4, 2, 6).
+        # The scale (which commutes with both) acts on z too: 2 * R(90) (1, 2, 3) = (-4, 2, 6).
         (SceneTransform(angle=math.pi / 2, scale=2.0), (1, 2, 3), (-4, 2, 6)),
     ],
 )
-def test_the_composition_order_is_flip_then_turn_then_scale(transform, point, expected):
+def test_the_composition_order_is_flip_then_turn(transform, point, expected):
     moved = transform.apply_points(np.array([point], dtype=np.float64))[0]
     np.testing.assert_allclose(moved, expected, atol=1e-12)
 

@@ -576,6 +576,22 @@ def evaluate_checkpoint(config: JobConfig, checkpoint) -> dict:
     return {"weights": weights, **result.as_dict()}
 
 
+def check_inputs(config: JobConfig, evaluate: bool = True) -> ScanPools:
+    """The job's pools, and its val folder listed when the run is evaluated: a missing
+    folder or a pool without labelled scans fails here, before the cluster does any work,
+    not after hours of training.
+
+    Raises:
+        ScanError naming the folder, ValueError for pools that cannot be used together.
+    """
+    from omnipq.data.store import list_scan_paths
+
+    pools = resolve_pools(config.data, config.semi.method)
+    if evaluate and config.data.val:
+        list_scan_paths(config.data.val)
+    return pools
+
+
 def run_training(
     config: JobConfig,
     evaluate: bool = True,
@@ -592,10 +608,7 @@ def run_training(
             training (small pools only): the steps then run without data tasks beside them,
             which is how the benchmark isolates the cost of distribution.
     """
-    if evaluate and config.data.val:
-        from omnipq.data.store import list_scan_paths
-
-        list_scan_paths(config.data.val)  # a missing val folder fails now, not after the fit
+    pools = check_inputs(config, evaluate)
     # On the driver's node, whose loss ends the job anyway: placed elsewhere, the loss of a
     # worker node would take the ledger with it and fail every later restart.
     ledger = RunLedger.options(
@@ -606,7 +619,6 @@ def run_training(
     ).remote()
     if on_ledger is not None:
         on_ledger(ledger)
-    pools = resolve_pools(config.data, config.semi.method)
     names = [LABELLED] + ([UNLABELLED] if pools.unlabelled else [])
     ranks = range(config.ray.num_workers)
     if materialize:  # from the start of the order: the benchmark runs fresh names only

@@ -64,7 +64,8 @@ def _drop_lines_after(path: Path, step: int) -> int:
     full disk) is dropped with a warning. Returns how many lines were dropped."""
     if not path.exists():
         return 0
-    lines = path.read_text().splitlines()
+    text = path.read_text()
+    lines = text.splitlines()
     kept = []
     for number, line in enumerate(lines, 1):
         try:
@@ -75,7 +76,8 @@ def _drop_lines_after(path: Path, step: int) -> int:
         last = step - 1 if record.get("kind") == "train" else step
         if record.get("step", -1) <= last:
             kept.append(line)
-    if len(kept) < len(lines):
+    # A whole last record without its newline is rewritten too: the next line would join it.
+    if len(kept) < len(lines) or (text and not text.endswith("\n")):
         write_text_atomically(path, "".join(x + "\n" for x in kept))
     return len(lines) - len(kept)
 
