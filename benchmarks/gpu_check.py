@@ -50,9 +50,9 @@ from omnipq.config import JobConfig, model_preset
 from omnipq.data.scan import Scan
 from omnipq.data.synth import generate_room
 from omnipq.distributed.sync import module_digest, synchronize_teacher_buffers
-from omnipq.semi.refiner import BANK_CHECKPOINT_KEY, InProcessRefiner, PseudoLabelBank
+from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank
 from omnipq.training.checkpoint import load_checkpoint, save_checkpoint
-from omnipq.training.local import GMF_GENERATOR
+from omnipq.training.local import LocalGmf
 from omnipq.training.state import build_train_state, step_generator
 from omnipq.training.step import train_step
 
@@ -115,10 +115,13 @@ def parity(device: torch.device, scans: list[Scan], num_points: int) -> dict:
         dev[0].pseudo_labels_accepted,
     ]
     for name, a, b in (("student", cpu[1], dev[1]), ("teacher", cpu[2], dev[2])):
-        result[f"{name}_weights"] = max(
-            float((a[k].double() - b[k].cpu().double()).abs().max()) for k in a if a[k].numel()
-        )
+        result[f"{name}_weights"] = _largest_difference(a, b)
     return result
+
+
+def _largest_difference(a: dict, b: dict) -> float:
+    """Largest |a - b| over two state dicts of one model (any devices)."""
+    return max(float((a[k].double() - b[k].cpu().double()).abs().max()) for k in a if a[k].numel())
 
 
 def _free_port() -> int:
@@ -170,40 +173,33 @@ def resume(device: torch.device, scans: list[Scan], num_points: int) -> dict:
 
     def fresh(seed: int):
         torch.manual_seed(seed)
-        return build_train_state(config, device), InProcessRefiner(config.semi, seed=0)
+        refiner = InProcessRefiner(config.semi, seed=0)
+        # The local loop's GMF parts: their state() and restore() are what its resume uses.
+        gmf = LocalGmf(refiner, refiner, PseudoLabelBank(), asynchronous=False)
+        return build_train_state(config, device), gmf
 
-    def step(state, refiner, bank):
+    def step(state, gmf):
+        batch = stream.batch_at(state.step)
         return train_step(
-            state,
-            stream.batch_at(state.step),
-            config,
-            refiner,
-            bank,
-            step_generator(0, state.step),
+            state, batch, config, gmf.refiner, gmf.bank, step_generator(0, state.step)
         )
 
-    state, refiner = fresh(0)
-    bank = PseudoLabelBank()
+    state, gmf = fresh(0)
     for _ in range(2):
-        step(state, refiner, bank)
+        step(state, gmf)
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "checkpoint.pt"
-        extra = {GMF_GENERATOR: refiner.generator_state(), BANK_CHECKPOINT_KEY: bank.state()}
-        save_checkpoint(path, state, extra=extra)
-        uninterrupted = step(state, refiner, bank)
+        save_checkpoint(path, state, extra=gmf.state())
+        uninterrupted = step(state, gmf)
         # Other initial weights, so that only what the checkpoint restores can agree.
-        resumed_state, resumed_refiner = fresh(1)
-        extra = load_checkpoint(path, resumed_state)
-    resumed_refiner.restore_generator(extra[GMF_GENERATOR])
-    resumed_bank = PseudoLabelBank()
-    resumed_bank.restore(extra[BANK_CHECKPOINT_KEY])
-    resumed = step(resumed_state, resumed_refiner, resumed_bank)
-    a, b = state.student.state_dict(), resumed_state.student.state_dict()
+        resumed_state, resumed_gmf = fresh(1)
+        resumed_gmf.restore(load_checkpoint(path, resumed_state), path, resumed_state.step)
+    resumed = step(resumed_state, resumed_gmf)
     return {
         "resumed_at": 2,
         "loss": abs(uninterrupted.loss - resumed.loss),
-        "student_weights": max(
-            float((a[k].double() - b[k].double()).abs().max()) for k in a if a[k].numel()
+        "student_weights": _largest_difference(
+            state.student.state_dict(), resumed_state.student.state_dict()
         ),
         "on_device": all(p.device.type == device.type for p in resumed_state.student.parameters()),
     }

@@ -106,12 +106,12 @@ def main(argv: list[str] | None = None) -> int:
         config, specs = load_job(args.config, args.set)
         config = absolute_local_paths(config)
         ensure_synthetic_data(config.data, specs)
-        check_inputs(config, evaluate=not args.no_eval)
+        pools = check_inputs(config, evaluate=not args.no_eval)
     except (ValueError, OSError) as error:  # a bad job file, a missing folder, no scans
         print(f"error: {error}", file=sys.stderr)
         return 2
     connect_ray(config)
-    summary = run_training(config, evaluate=not args.no_eval)
+    summary = run_training(config, evaluate=not args.no_eval, pools=pools)
     path = write_summary(summary, config)
     print("OMNIPQ_SUMMARY " + json.dumps(summary.as_dict()), flush=True)
     print(f"summary written to {path}", flush=True)

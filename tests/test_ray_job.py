@@ -105,6 +105,18 @@ def run_submit(env: dict, *args: str) -> subprocess.CompletedProcess:
     )
 
 
+def local_pools(tmp_path: Path, val: str = "") -> list[str]:
+    """The smoke job's run folder and synthesized train pool under ``tmp_path``."""
+    return [
+        "--set",
+        f'run.out_dir="{tmp_path}"',
+        "--set",
+        f'data.train="{tmp_path / "data" / "train"}"',
+        "--set",
+        f'data.val="{val}"',
+    ]
+
+
 def submit(env: dict, *args: str) -> dict:
     run = run_submit(env, "--no-eval", *args)
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-4000:]
@@ -136,15 +148,7 @@ class MetricNames(threading.Thread):
 def test_submitted_smoke_job_succeeds(head, tmp_path):
     scraper = MetricNames(head["OMNIPQ_TEST_METRICS_URL"])
     scraper.start()
-    summary = submit(
-        head,
-        "--set",
-        f'run.out_dir="{tmp_path}"',
-        "--set",
-        f'data.train="{tmp_path / "data" / "train"}"',
-        "--set",
-        'data.val=""',
-    )
+    summary = submit(head, *local_pools(tmp_path))
     assert summary["steps"] == 6 and summary["gmf_mode"] == "async-actor-pool"
     assert summary["metrics"]["teacher_identical"]
     assert summary["metrics"]["totals"]["steps"] == 12
@@ -167,15 +171,7 @@ def test_submitted_smoke_job_succeeds(head, tmp_path):
 def test_a_missing_val_folder_fails_the_job_before_it_trains(head, tmp_path, s3_bucket):
     # On S3, so that the job file's [synthesize] table does not generate it.
     missing = f"s3://{s3_bucket}/no-such-val"
-    run = run_submit(
-        head,
-        "--set",
-        f'run.out_dir="{tmp_path}"',
-        "--set",
-        f'data.train="{tmp_path / "data" / "train"}"',
-        "--set",
-        f'data.val="{missing}"',
-    )
+    run = run_submit(head, *local_pools(tmp_path, val=missing))
     assert run.returncode != 0
     assert f"error: {missing}: folder does not exist" in run.stdout, run.stdout[-4000:]
     assert "OMNIPQ_SUMMARY" not in run.stdout

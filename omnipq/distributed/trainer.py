@@ -597,6 +597,7 @@ def run_training(
     evaluate: bool = True,
     on_ledger: Callable[[object], None] | None = None,
     materialize: bool = False,
+    pools: ScanPools | None = None,
 ) -> RunSummary:
     """Fit the job on the connected Ray cluster (``ray.init`` must have run) and summarise it.
 
@@ -607,8 +608,11 @@ def run_training(
         materialize: preprocess every epoch of the pools into the object store before
             training (small pools only): the steps then run without data tasks beside them,
             which is how the benchmark isolates the cost of distribution.
+        pools: what :func:`check_inputs` returned for this job, if the caller ran it
+            already (the pools are not listed twice).
     """
-    pools = check_inputs(config, evaluate)
+    if pools is None:
+        pools = check_inputs(config, evaluate)
     # On the driver's node, whose loss ends the job anyway: placed elsewhere, the loss of a
     # worker node would take the ledger with it and fail every later restart.
     ledger = RunLedger.options(

@@ -45,7 +45,7 @@ def save_checkpoint(path: str | Path, state: TrainState, extra: dict | None = No
         "config": config_to_dict(state.config),
         "extra": dict(extra or {}),
     }
-    _write_atomically(path, payload)
+    write_atomically(path, lambda f: torch.save(payload, f))
 
 
 def export_weights(checkpoint: str | Path, path: str | Path) -> None:
@@ -59,11 +59,7 @@ def export_weights(checkpoint: str | Path, path: str | Path) -> None:
     payload = read_checkpoint(checkpoint)
     weights = {key: payload[key] for key in ("format", "step", "student", "teacher", "config")}
     weights["weights_only"] = True
-    _write_atomically(Path(path), weights)
-
-
-def _write_atomically(path: Path, payload: dict) -> None:
-    write_atomically(path, lambda f: torch.save(payload, f))
+    write_atomically(path, lambda f: torch.save(weights, f))
 
 
 def read_checkpoint(path: str | Path, map_location: torch.device | str = "cpu") -> dict:
