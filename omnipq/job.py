@@ -121,7 +121,9 @@ def main(argv: list[str] | None = None) -> int:
             f"error: run stopped at step {summary.steps} of {config.train.num_steps}",
             file=sys.stderr,
         )
-    return 0 if done else 1
+    if "error" in summary.eval:
+        print(f"error: the evaluation failed: {summary.eval['error']}", file=sys.stderr)
+    return 0 if done and "error" not in summary.eval else 1
 
 
 if __name__ == "__main__":

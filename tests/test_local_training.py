@@ -87,6 +87,25 @@ def test_local_data_strips_walls_and_counts_bad_files(dataset, tmp_path):
     assert supervised.unlabelled == ()
 
 
+def test_a_val_folder_with_nothing_to_score_fails_before_training(dataset, tmp_path):
+    # Every val file bad, or none labelled: the local mode and the Ray driver's evaluation
+    # both refuse it by name rather than report a run without a score.
+    from omnipq.distributed.trainer import evaluate_checkpoint
+
+    val = tmp_path / "val"
+    (val / "a.npz").parent.mkdir()
+    (val / "a.npz").write_bytes(b"not an npz")
+    write_rooms(val, 1, seed=12, labelled=False, prefix="bare")
+    config = job(dataset, tmp_path, "qmt")
+    config = replace(config, data=replace(config.data, val=str(val)))
+    expected = f"{val}: no labelled scan to validate on (1 bad files, 1 scans without walls)"
+    with pytest.raises(ValueError, match="first bad file .*a.npz") as raised:
+        load_local_data(config)
+    assert str(raised.value).startswith(expected)
+    with pytest.raises(ValueError, match="no labelled scan to validate on"):
+        evaluate_checkpoint(config, checkpoint=None)
+
+
 def test_fully_labelled_split_feeds_the_teacher_its_labelled_scans(dataset, tmp_path):
     # The paper's 100 % row: D_U is empty, so QMT and GMF read the labelled scans, whose
     # walls still supervise the student but never reach the teacher terms.

@@ -16,6 +16,7 @@ from omnipq.config import DataConfig, RayConfig  # noqa: E402
 from omnipq.data.scan import Scan  # noqa: E402
 from omnipq.data.store import write_scan  # noqa: E402
 from omnipq.distributed.data import (  # noqa: E402
+    CyclingShard,
     RankSlots,
     Visit,
     data_start,
@@ -25,6 +26,7 @@ from omnipq.distributed.data import (  # noqa: E402
     prepare_block,
     prepare_row,
     rank_visits,
+    rank_visits_through,
     resolve_pools,
     scan_dataset,
 )
@@ -111,6 +113,18 @@ def test_rank_visits_are_each_ranks_slots_of_every_step():
         rank_visits(order, RankSlots(2, 2, 3))
 
 
+def test_rank_visits_through_counts_the_ranks_slots_up_to_a_visit():
+    # Against a count of the rank's own share of an order of indices, for every index.
+    for world, per_rank in ((1, 4), (2, 3), (3, 2)):
+        order = list(range(60))
+        for rank in range(world):
+            slots = RankSlots(rank, world, per_rank)
+            mine = rank_visits(order, slots)
+            for index in range(-1, 60):
+                count = sum(1 for i in mine if i <= index)
+                assert rank_visits_through(index, slots) == count, (slots, index)
+
+
 def test_prepare_block_keeps_the_good_rows_of_a_block_in_order(tmp_path):
     rng = np.random.default_rng(1)
     scans = [
@@ -120,18 +134,19 @@ def test_prepare_block_keeps_the_good_rows_of_a_block_in_order(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"not an npz")
     paths.insert(1, str(tmp_path / "bad.npz"))
     paths.append(str(tmp_path / "gone.npz"))  # listed, then deleted before the read
-    block = {"path": np.array(paths), "epoch": np.array([0, 0, 3, 1, 0])}
+    block = {"path": np.array(paths), "epoch": np.array([0, 0, 3, 1, 0]), "visit": np.arange(5)}
     kwargs = dict(num_points=64, base_seed=0, drop_walls=True, need_normals=False)
     columns = prepare_block(block, **kwargs)
     assert list(columns["scan_id"]) == ["s0", "s1", "s2"] and columns["ok"].all()
     assert list(columns["path"]) == [paths[0], paths[2], paths[3]]
-    assert list(columns["epoch"]) == [0, 3, 1]
+    assert list(columns["epoch"]) == [0, 3, 1] and list(columns["visit"]) == [0, 2, 3]
     assert columns["student_points"].shape == (3, 64, 3) and columns["walls"].shape[0] == 3
     for i, scan in enumerate(scans):  # every view point is one of the scan's own points
         view = columns["student_points"][i].astype(np.float64)
         nearest = np.min(np.linalg.norm(view[:, None] - scan.points[None], axis=-1), axis=1)
         assert nearest.max() < 1e-6
-    bad = prepare_block({"path": np.array(paths[1:2]), "epoch": np.array([0])}, **kwargs)
+    only_bad = {"path": np.array(paths[1:2]), "epoch": np.array([0]), "visit": np.array([1])}
+    bad = prepare_block(only_bad, **kwargs)
     assert set(bad) == set(columns)
     assert all(bad[k].shape == (0, *columns[k].shape[1:]) for k in columns)
 
@@ -153,7 +168,7 @@ def test_a_file_failing_in_preprocessing_costs_only_its_row(tmp_path, monkeypatc
         write_scan(Scan(name, rng.normal(size=(300, 3)).astype(np.float32)), str(tmp_path))
         for name in "abc"
     ]
-    block = {"path": np.array(paths), "epoch": np.zeros(3, np.int64)}
+    block = {"path": np.array(paths), "epoch": np.zeros(3, np.int64), "visit": np.arange(3)}
     columns = prepare_block(block, num_points=64, base_seed=0, drop_walls=True, need_normals=True)
     assert list(columns["scan_id"]) == ["a", "c"]
 
@@ -275,5 +290,74 @@ def test_pool_bigger_than_object_store_streams(big_pool, tmp_path):
             "bad_npy.npz",
             "bad_truncated.npz",
         ]
+    finally:
+        ray.shutdown()
+
+
+def test_a_resumed_rank_reads_on_past_the_bad_files_it_met(tmp_path):
+    """A rank that met bad files runs ahead of its slots by as many visits; its resumed
+    dataset, started that far past the step's slots, reads what the uninterrupted one read."""
+    rng = np.random.default_rng(3)
+    paths = [
+        write_scan(Scan(f"s{i:02d}", rng.normal(size=(200, 3)).astype(np.float32)), str(tmp_path))
+        for i in range(12)
+    ]
+    order = epoch_order(paths, 2, 0)
+    slots = [RankSlots(r, 2, 2) for r in range(2)]
+    # Three files unreadable from the start (in both epochs, wherever the order puts them).
+    bad = {rank_visits(order, slots[r])[k].path for r, k in ((0, 0), (0, 3), (1, 1))}
+    for path in bad:
+        Path(path).write_bytes(b"not a scan")
+    config = RayConfig(cpus_per_data_task=0.5, scans_per_block=2)
+
+    def shard(rank: int, start: int = 0, skip: int = 0) -> CyclingShard:
+        ds = scan_dataset(
+            paths,
+            None,
+            32,
+            0,
+            True,
+            False,
+            config,
+            num_passes=2,
+            start=start,
+            slots=slots[rank],
+            skip=skip,
+        )
+        ds.context.execution_options.preserve_order = True  # as Train's ingest reads it
+        return CyclingShard(ds, 2, False, slots=slots[rank])
+
+    def read(source: CyclingShard, steps: int) -> list[tuple[str, bytes]]:
+        """(scan id, student view bytes) of each row of the next ``steps`` batches."""
+        rows = []
+        for _ in range(steps):
+            views = source.next()
+            points = views.student.points.numpy()
+            rows += [(i, points[n].tobytes()) for n, i in enumerate(views.student.scan_ids)]
+        return rows
+
+    os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        for rank in range(2):
+            mine = rank_visits(order, slots[rank])
+            good = [v for v in mine if v.path not in bad]
+            whole = shard(rank)
+            rows, skipped = [], {}
+            for steps in range(1, len(good) // 2 + 1):
+                rows += read(whole, 1)
+                skipped[steps] = whole.skipped(steps)
+                # Independently: the bad visits before the rank's (2 steps)-th good one.
+                last = mine.index(good[2 * steps - 1])
+                assert skipped[steps] == sum(v.path in bad for v in mine[: last + 1])
+            assert [i for i, _ in rows] == [Path(v.path).stem for v in good[: len(rows)]]
+            assert max(skipped.values()) > 0
+            for steps in (1, 3):
+                start = data_start(steps, 4, len(paths), 2)
+                resumed = read(shard(rank, start, skipped[steps]), len(rows) // 2 - steps)
+                assert resumed == rows[2 * steps :], (rank, steps)
+                if skipped[steps]:  # read from the step's slots alone, it would reread
+                    stale = read(shard(rank, start), len(rows) // 2 - steps)
+                    assert stale != rows[2 * steps :]
     finally:
         ray.shutdown()

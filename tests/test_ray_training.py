@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import threading
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -118,8 +120,9 @@ def test_two_node_fit_teacher_identical_and_resume(two_nodes, workdir):
     assert r["restored_teacher_digest"] == history[-1]["teacher_digest"]
     assert r["restored_student_digest"] == history[-1]["student_digest"]
     assert resumed.ledger.steps_redone == 0
-    # ... and its datasets read on from step 6's place in the seeded order.
-    assert {step for _, step in resumed.ledger.data_starts} == {6}
+    # ... and its datasets read on from step 6's place in the seeded order (no bad file
+    # here, so no rank had run ahead of its slots).
+    assert {(start.step, start.skip) for start in resumed.ledger.data_starts} == {(6, 0)}
 
 
 # QMT + GMF jobs that repeat bit for bit: refits run in the step (sync), or on the actor
@@ -145,13 +148,69 @@ def reported(summary) -> dict[int, tuple]:
     return compared(map(json.loads, rows))
 
 
+@pytest.fixture(scope="module")
+def bad_pool(workdir) -> BadPool:
+    """A copy of the smoke pool with two files unreadable from the start: rank 1's first
+    labelled visit and rank 0's first unlabelled one (and their later epochs). Those ranks
+    run ahead of their slots from step 1 on, before any checkpoint, and more at each epoch
+    the bad files come round to them."""
+    from omnipq.distributed.data import (
+        LABELLED,
+        epoch_order,
+        passes_for_run,
+        pool_slots,
+        rank_visits,
+        resolve_pools,
+    )
+
+    smoke_config(workdir, "bad-pool")  # generates the smoke data
+    train = workdir / "bad-pool" / "train"
+    shutil.copytree(workdir / "data" / "train", train)
+    override = f'data.train="{train}"'
+    config = smoke_config(workdir, "bad-pool", *MODES["sync"], override)
+    pools = resolve_pools(config.data, config.semi.method)
+    visits, bad = {}, set()
+    for name, rank in ((LABELLED, 1), ("unlabelled", 0)):
+        paths = pools.labelled if name == LABELLED else pools.unlabelled
+        for r in range(config.ray.num_workers):
+            slots = pool_slots(config, name, r)
+            per_step = slots.world * slots.per_rank
+            passes = passes_for_run(len(paths), per_step, config.train.num_steps)
+            visits[name, r] = rank_visits(epoch_order(paths, passes, config.train.seed), slots)
+        bad.add(visits[name, rank][0].path)
+    for path in bad:
+        Path(path).write_bytes(b"not a scan")
+    return BadPool(override, frozenset(bad), visits)
+
+
+class BadPool(NamedTuple):
+    """The job override of :func:`bad_pool`'s folder, its unreadable files, and each
+    (pool, rank)'s visits of the seeded order (path and epoch)."""
+
+    override: str
+    bad: frozenset
+    visits: dict
+
+
+def skips_at(pool: BadPool, step: int, per_rank: int = 2) -> dict[tuple[str, int], int]:
+    """(pool, rank) -> the bad visits a rank had read when it had ``step`` batches of
+    ``per_rank`` good ones: counted from its visits alone, independently of the trainer."""
+    skips = {}
+    for key, visits in pool.visits.items():
+        good = [i for i, v in enumerate(visits) if v.path not in pool.bad]
+        last = good[step * per_rank - 1]
+        skips[key] = sum(v.path in pool.bad for v in visits[: last + 1])
+    return skips
+
+
 @pytest.fixture(scope="module", params=sorted(MODES))
-def steady(request, two_nodes, workdir):
-    """(mode, the mode's job run once, uninterrupted)."""
+def steady(request, two_nodes, workdir, bad_pool):
+    """(mode, the mode's job on the pool with bad files, run once, uninterrupted)."""
     from omnipq.distributed.trainer import run_training
 
     mode = request.param
-    summary = run_training(smoke_config(workdir, f"steady-{mode}", *MODES[mode]), False)
+    config = smoke_config(workdir, f"steady-{mode}", *MODES[mode], bad_pool.override)
+    summary = run_training(config, False)
     first = reported(summary)
     assert sorted(first) == [3, 6, 9] and all(np.isfinite(row[1]) for row in first.values())
     assert first[3][2] != first[9][2]  # the weights moved
@@ -171,11 +230,11 @@ def registered_checkpoints(snapshot: Path) -> list:
         return []
 
 
-def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, steady):
+def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, steady, bad_pool):
     from omnipq.distributed import trainer
 
     mode, uninterrupted = steady
-    config = smoke_config(workdir, f"killed-{mode}", *MODES[mode])
+    config = smoke_config(workdir, f"killed-{mode}", *MODES[mode], bad_pool.override)
     outcome: dict = {}
     handles: list = []
 
@@ -247,11 +306,18 @@ def test_killed_worker_restores_and_counts_redone_steps(two_nodes, workdir, stea
         assert at_restore["gmf_generator_digest"] not in ("", seeded)
         restored_generators = summary.metrics["restored_gmf_generator_digest"]
         assert restored_generators == at_restore["gmf_generator_digest"]
-    # The restarted group's datasets start at the restored step's data position.
+    # The restarted group's datasets start at the restored step's data position, each
+    # rank past the bad files it had met by then (skipped, their rows dropped), so the
+    # redone steps read what they read before.
+    assert sorted(Path(p) for p, _ in summary.ledger.bad_files) == sorted(map(Path, bad_pool.bad))
     starts = summary.ledger.data_starts
-    assert [step for _, step in starts] == [0] * (len(starts) // 2) + [restored] * (
-        len(starts) // 2
-    )
+    half = len(starts) // 2
+    assert [(s.step, s.skip) for s in starts[:half]] == [(0, 0)] * half
+    skips = skips_at(bad_pool, restored)
+    assert {s.dataset: s.skip for s in starts[half:]} == {
+        f"{name}-rank{rank}": skip for (name, rank), skip in skips.items()
+    }
+    assert all(s.step == restored for s in starts[half:]) and max(skips.values()) > 0
     assert summary.metrics["teacher_identical"]
     # Then every rank resumed its own random streams and data slots (and, scheduled, the
     # bank and its refits in flight), so the redone steps and the rest are the uninterrupted

@@ -133,17 +133,19 @@ def convert_scans(
                 (str(p), lambda p=p: load_point_cloud(p)) for p in _point_cloud_files(input_path)
             )
     report = ConvertReport()
-    written_from: dict[str, str] = {}  # scan id -> the source it was written from
+    # casefold(scan id) -> (scan id, the source it was written from): ids that differ only in
+    # case name one file on a case-insensitive file system (macOS, Windows).
+    written_from: dict[str, tuple[str, str]] = {}
     for source, load in scans:
         try:
             scan = load()
-            if scan.scan_id in written_from:
+            if (earlier := written_from.get(scan.scan_id.casefold())) is not None:
                 # Two inputs with one id (room.ply beside room.npy, two clouds of one ARKit
                 # video) would land on one .npz: the second would silently replace the first.
                 raise ScanError(
                     source,
-                    f"scan id {scan.scan_id!r} was already written from "
-                    f"{written_from[scan.scan_id]}",
+                    f"scan id {scan.scan_id!r} was already written from {earlier[1]}"
+                    + ("" if earlier[0] == scan.scan_id else f" (as {earlier[0]!r})"),
                 )
             if normals:
                 scan = validate_scan(ensure_normals(scan))
@@ -152,7 +154,7 @@ def convert_scans(
             log.warning("skipping %s: %s", source, error)
             report.skipped.append((source, str(error)))
             continue
-        written_from[scan.scan_id] = source
+        written_from[scan.scan_id.casefold()] = (scan.scan_id, source)
         report.num_unlabelled += int(not scan.is_labelled)
     return report
 

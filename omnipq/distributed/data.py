@@ -17,10 +17,14 @@ one would have seen, and every epoch other subsets than the last.
 
 A bad file costs only itself: its read or decode returns ``ok=False`` with the error,
 records the path in the run ledger, and the row is dropped from its block
-(:func:`prepare_block`).
+(:func:`prepare_block`). The rank's later batches then take the next visits of its slots, so
+it runs ahead of its slots by the bad files it met (:meth:`CyclingShard.skipped`); the
+checkpoint keeps that lead, and a resumed dataset starts past it (``skip``), so the redone
+steps read what they read before.
 
 Row schema after :func:`prepare_block` (K = ``model.num_points``, G = ``MAX_WALLS``):
-    scan_id: str; path: str; epoch: int; ok: bool; error: str;
+    scan_id: str; path: str; epoch: int; visit: int (the visit's index in the seeded order);
+    ok: bool; error: str;
     student_points, teacher_points: (K, 3) float32;
     student_normals, teacher_normals: (K, 3) float32;
     walls: (G, 8) float32 zero-padded; num_walls: int (-1 when unlabelled).
@@ -32,7 +36,7 @@ import hashlib
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import ray
@@ -219,17 +223,18 @@ def _normals_or_zeros(normals: np.ndarray | None, num_points: int) -> np.ndarray
 
 
 def prepare_block(batch: dict[str, np.ndarray], num_points: int, **kwargs) -> dict[str, np.ndarray]:
-    """:func:`prepare_row` over one block of visits (``batch``: ``path`` and ``epoch``
-    columns of B visits), the good rows stacked column by column and the bad ones dropped.
+    """:func:`prepare_row` over one block of visits (``batch``: ``path``, ``epoch`` and
+    ``visit`` columns of B visits), the good rows stacked column by column and the bad ones
+    dropped.
 
     One call and one Arrow conversion per block instead of one per row (each row holds four
     (K, 3) arrays). A block of bad files only gives an empty block of the same schema.
     """
     rows = [
-        prepare_row(path, int(epoch), num_points, **kwargs)
-        for path, epoch in zip(batch["path"], batch["epoch"], strict=True)
+        prepare_row(path, int(epoch), num_points, **kwargs) | {"visit": int(visit)}
+        for path, epoch, visit in zip(batch["path"], batch["epoch"], batch["visit"], strict=True)
     ]
-    good = [row for row in rows if row["ok"]] or [empty_row("", num_points, "")]
+    good = [row for row in rows if row["ok"]] or [empty_row("", num_points, "") | {"visit": -1}]
     columns = {key: np.stack([row[key] for row in good]) for key in good[0]}
     if not good[0]["ok"]:  # every file of the block was bad: an empty block, same schema
         columns = {key: value[:0] for key, value in columns.items()}
@@ -269,7 +274,10 @@ class RankSlots(NamedTuple):
     per_rank: int
 
 
-def rank_visits(visits: Sequence[Visit], slots: RankSlots) -> list[Visit]:
+_V = TypeVar("_V")
+
+
+def rank_visits(visits: Sequence[_V], slots: RankSlots) -> list[_V]:
     """The visits of ``slots.rank``, in order; the tail that would not fill a whole step for
     every rank is dropped, so all ranks get as many visits and start a new pass together."""
     rank, world, per_rank = slots
@@ -278,6 +286,16 @@ def rank_visits(visits: Sequence[Visit], slots: RankSlots) -> list[Visit]:
     per_step = world * per_rank
     whole = len(visits) - len(visits) % per_step
     return [visit for i, visit in enumerate(visits[:whole]) if (i % per_step) // per_rank == rank]
+
+
+def rank_visits_through(index: int, slots: RankSlots) -> int:
+    """How many of the rank's slots the seeded order holds from its start up to and
+    including visit ``index`` (0 for ``index`` < 0): its visits read once it read that one."""
+    if index < 0:
+        return 0
+    steps, within = divmod(index + 1, slots.world * slots.per_rank)
+    mine = min(max(within - slots.rank * slots.per_rank, 0), slots.per_rank)
+    return steps * slots.per_rank + mine
 
 
 def passes_for_run(pool_size: int, scans_per_step: int, num_steps: int, cap: int = 64) -> int:
@@ -300,6 +318,7 @@ def scan_dataset(
     num_passes: int = 1,
     start: int = 0,
     slots: RankSlots | None = None,
+    skip: int = 0,
 ) -> ray.data.Dataset:
     """A lazy, streamed dataset of preprocessed rows (see the module docstring).
 
@@ -307,15 +326,17 @@ def scan_dataset(
     seeded order (:func:`epoch_order`); iterating the dataset again repeats the same visits.
     ``start`` > 0: the seeded order without its first ``start`` visits (a resumed run's data
     position, :func:`data_start`). ``slots``: only one rank's visits of what is left
-    (:func:`rank_visits`); streamed in that order (:func:`ordered_ingest_options`).
+    (:func:`rank_visits`); streamed in that order (:func:`ordered_ingest_options`), without
+    its first ``skip`` (the lead a resumed rank had taken over its slots, by the bad files it
+    had met: :meth:`CyclingShard.skipped`). Each row keeps its visit's index in the order.
     """
-    visits = epoch_order(paths, num_passes, base_seed)[start:]
+    visits = list(enumerate(epoch_order(paths, num_passes, base_seed)))[start:]
     if slots is not None:
-        visits = rank_visits(visits, slots)
+        visits = rank_visits(visits, slots)[skip:]
     # The visits themselves are a few bytes each; the files are read inside the preparing
     # task, so a file's bytes never enter the object store, only its prepared views do.
     ds = ray.data.from_items(
-        [{"path": v.path, "epoch": v.epoch} for v in visits],
+        [{"path": v.path, "epoch": v.epoch, "visit": i} for i, v in visits],
         override_num_blocks=max(1, -(-len(visits) // max(1, ray_config.scans_per_block))),
     )
     # A whole block per call (batch_size=None), at a fractional CPU share (the default of
@@ -362,6 +383,19 @@ def ordered_ingest_options():
     return options
 
 
+def pool_slots(config: JobConfig, name: str, rank: int) -> RankSlots:
+    """Rank ``rank``'s slots of the ``labelled`` or ``unlabelled`` pool: each step takes
+    ``train.batch_size`` labelled and ``semi.unlabelled_per_batch`` (default the same)
+    unlabelled visits from every rank."""
+    if name == LABELLED:
+        per_rank = config.train.batch_size
+    elif name == UNLABELLED:
+        per_rank = config.semi.unlabelled_per_batch or config.train.batch_size
+    else:
+        raise ValueError(f"unknown dataset {name!r}: expected {LABELLED!r} or {UNLABELLED!r}")
+    return RankSlots(rank, config.ray.num_workers, per_rank)
+
+
 def pool_dataset(
     config: JobConfig,
     pools: ScanPools,
@@ -369,27 +403,21 @@ def pool_dataset(
     rank: int,
     ledger=None,
     start_step: int = 0,
+    skip: int = 0,
 ) -> ray.data.Dataset:
     """Rank ``rank``'s share of the ``labelled`` or ``unlabelled`` pool of a run, positioned
-    at ``start_step``.
+    at ``start_step`` and ``skip`` visits past the rank's slots of it.
 
     It holds as many epochs as the whole run consumes (:func:`passes_for_run`), in the
     same seeded order whatever the start, so a resumed run reads on where it stopped; of
     that order, the visits the rank's slots take (:func:`rank_visits`).
     """
+    slots = pool_slots(config, name, rank)
     if name == LABELLED:
-        paths, per_rank, drop_walls, need_normals = (
-            pools.labelled,
-            config.train.batch_size,
-            False,
-            False,
-        )
-    elif name == UNLABELLED:
-        per_rank = config.semi.unlabelled_per_batch or config.train.batch_size
-        paths, drop_walls, need_normals = pools.unlabelled, True, uses_gmf(config.semi.method)
+        paths, drop_walls, need_normals = pools.labelled, False, False
     else:
-        raise ValueError(f"unknown dataset {name!r}: expected {LABELLED!r} or {UNLABELLED!r}")
-    per_step = config.ray.num_workers * per_rank
+        paths, drop_walls, need_normals = pools.unlabelled, True, uses_gmf(config.semi.method)
+    per_step = slots.world * slots.per_rank
     passes = passes_for_run(len(paths), per_step, config.train.num_steps)
     dataset = scan_dataset(
         paths,
@@ -402,7 +430,8 @@ def pool_dataset(
         ledger=ledger,
         num_passes=passes,
         start=data_start(start_step, per_step, len(paths), passes),
-        slots=RankSlots(rank, config.ray.num_workers, per_rank),
+        slots=slots,
+        skip=skip,
     )
     # Each rank executes its datasets in its own process, whose terminal progress bars
     # would reach the job's log as cursor escapes around every line (the run summary's too).
@@ -411,6 +440,15 @@ def pool_dataset(
 
 
 # ---------------------------------------------------------------- rows -> StepInputs
+
+
+class PoolViews(NamedTuple):
+    """One batch of a pool as a rank reads it: the student and teacher views of its B scans,
+    and the seeded order's index of its last visit (-1 for none)."""
+
+    student: Batch
+    teacher: Batch
+    last_visit: int
 
 
 def _batch_from_columns(batch: dict[str, np.ndarray], prefix: str, labelled: bool) -> Batch:
@@ -433,7 +471,7 @@ def _batch_from_columns(batch: dict[str, np.ndarray], prefix: str, labelled: boo
 
 
 class ViewsCollate(NumpyBatchCollateFn):
-    """Rows of one pool -> (student Batch, teacher Batch), both (B, K, 3) on the CPU.
+    """Rows of one pool -> :class:`PoolViews`, both views (B, K, 3) on the CPU.
 
     Ray Data calls this on its prefetch threads; device transfer happens in the worker.
     """
@@ -441,22 +479,24 @@ class ViewsCollate(NumpyBatchCollateFn):
     def __init__(self, labelled: bool):
         self.labelled = labelled
 
-    def __call__(self, batch: dict[str, np.ndarray]) -> tuple[Batch, Batch]:
-        return (
+    def __call__(self, batch: dict[str, np.ndarray]) -> PoolViews:
+        visits = batch["visit"]
+        return PoolViews(
             _batch_from_columns(batch, "student", self.labelled),
             _batch_from_columns(batch, "teacher", self.labelled),
+            int(visits.max()) if len(visits) else -1,
         )
 
 
 def step_inputs_from_views(
-    labelled: tuple[Batch, Batch], unlabelled: tuple[Batch, Batch] | None, with_teacher: bool
+    labelled: PoolViews, unlabelled: PoolViews | None, with_teacher: bool
 ) -> StepInputs:
     """One step's inputs: labelled + unlabelled student views, and the teacher views."""
     if unlabelled is None:
-        student, teacher = labelled
+        student, teacher = labelled.student, labelled.teacher
     else:
-        student = concat_batches(labelled[0], unlabelled[0])
-        teacher = concat_batches(labelled[1], unlabelled[1])
+        student = concat_batches(labelled.student, unlabelled.student)
+        teacher = concat_batches(labelled.teacher, unlabelled.teacher)
     return StepInputs(student_view=student, teacher_view=teacher if with_teacher else None)
 
 
@@ -472,14 +512,37 @@ class CyclingShard:
     same step and their epochs stay in lockstep.
     """
 
-    def __init__(self, shard, batch_size: int, labelled: bool, shuffle_buffer: int = 0):
+    def __init__(
+        self,
+        shard,
+        batch_size: int,
+        labelled: bool,
+        shuffle_buffer: int = 0,
+        slots: RankSlots | None = None,
+    ):
         self.shard = shard
         self.batch_size = batch_size
         self.collate = ViewsCollate(labelled)
         self.shuffle_buffer = shuffle_buffer
+        self.slots = slots
         self.passes = 0
         self.batches_in_pass = 0
+        self.last_visit = -1  # the furthest visit of the seeded order read in this pass
         self._iterator = None
+
+    def skipped(self, steps: int) -> int:
+        """Visits of the rank's slots this shard has read beyond ``steps`` batches of them:
+        the bad files it met (their rows were dropped), by which it runs ahead of its slots.
+
+        A resumed dataset starts that far past the slots of ``steps`` (``pool_dataset``'s
+        ``skip``), so the redone steps take the batches they took before. 0 without
+        ``slots``, and once a pass started over or the order wrapped (a run longer than the
+        capped epochs): there the position no longer follows the steps, as before.
+        """
+        if self.slots is None or self.passes > 0:
+            return 0
+        ahead = rank_visits_through(self.last_visit, self.slots) - steps * self.slots.per_rank
+        return max(0, ahead)
 
     def _start_pass(self):
         kwargs = {}
@@ -495,19 +558,21 @@ class CyclingShard:
             )
         )
 
-    def next(self) -> tuple[Batch, Batch]:
+    def next(self) -> PoolViews:
         for _ in range(2):
             if self._iterator is None:
                 self._iterator = self._start_pass()
             try:
                 item = next(self._iterator)
                 self.batches_in_pass += 1
+                self.last_visit = max(self.last_visit, item.last_visit)
                 return item
             except StopIteration:
                 empty = self.batches_in_pass == 0
                 self._iterator = None
                 self.passes += 1
                 self.batches_in_pass = 0
+                self.last_visit = -1
                 if empty:
                     break
         raise RuntimeError(

@@ -24,6 +24,17 @@ class WorkerInfo:
 
 
 @dataclass(frozen=True)
+class DataStart:
+    """Where one rank's dataset of one pool started reading, each time a worker group's
+    datasets were built: at ``step``'s slots of the seeded order (0: its start), ``skip``
+    visits past them (the bad files the rank had met before that checkpoint)."""
+
+    dataset: str
+    step: int
+    skip: int = 0
+
+
+@dataclass(frozen=True)
 class LedgerSummary:
     """What the ledger saw over the whole run.
 
@@ -35,8 +46,8 @@ class LedgerSummary:
             after resuming from an older checkpoint.
         max_step: the highest step any attempt finished.
         workers: every worker that registered.
-        data_starts: ``(dataset, step)`` each time a worker group's datasets were built:
-            the checkpoint step whose data position they read on from (0: the start).
+        data_starts: every :class:`DataStart` of a worker group's datasets (built at the
+            first start and at each restart).
     """
 
     bad_files: tuple[tuple[str, str], ...] = ()
@@ -45,7 +56,7 @@ class LedgerSummary:
     steps_redone: int = 0
     max_step: int = 0
     workers: tuple[WorkerInfo, ...] = field(default_factory=tuple)
-    data_starts: tuple[tuple[str, int], ...] = ()
+    data_starts: tuple[DataStart, ...] = ()
 
     @property
     def num_bad_files(self) -> int:
@@ -73,7 +84,7 @@ class RunLedger:
         self._redone = 0
         self._max_step = 0
         self._workers: list[WorkerInfo] = []
-        self._data_starts: list[tuple[str, int]] = []
+        self._data_starts: list[DataStart] = []
 
     def record_bad(self, path: str, error: str) -> None:
         self._bad.setdefault(path, error)
@@ -86,8 +97,8 @@ class RunLedger:
             self._redone += count_redone_steps(self._max_step, restored_step)
         return self._attempts
 
-    def record_data_start(self, dataset: str, step: int) -> None:
-        self._data_starts.append((dataset, step))
+    def record_data_start(self, dataset: str, step: int, skip: int = 0) -> None:
+        self._data_starts.append(DataStart(dataset, step, skip))
 
     def register_worker(self, attempt: int, rank: int, pid: int, node_id: str) -> None:
         self._workers.append(WorkerInfo(attempt, rank, pid, node_id))

@@ -36,6 +36,7 @@ from omnipq.distributed.data import (
     ScanPools,
     ordered_ingest_options,
     pool_dataset,
+    pool_slots,
     rank_dataset_name,
     resolve_pools,
     step_inputs_from_views,
@@ -57,6 +58,9 @@ RANK_SEED_STRIDE = 7919  # per-rank offset of the step generator's seed
 # The checkpoint's ``extra`` key of the synchronous refiners' RNG states, one per rank.
 GMF_GENERATORS = "gmf_generators"
 RANK_RNG_STATES = "rank_rng_states"  # each rank's global python/numpy/torch generators
+# The reported metric of each rank's lead over its data slots, {pool: visits}, rank order
+# (the bad files it met: CyclingShard.skipped); the driver starts a resumed group past it.
+DATA_SKIPS = "data_skips"
 # GMF's label state has one entry per rank under omnipq.semi.refiner's checkpoint keys: the
 # bank's labels and, with a delivery schedule, the refits taken and not yet handed over.
 
@@ -304,17 +308,12 @@ def train_worker(loop_config: dict) -> None:
     ledger.register_worker.remote(attempt, rank, os.getpid(), node_id)
 
     with_unlabelled = uses_unlabelled(config.semi.method)
-    labelled = CyclingShard(
-        ray.train.get_dataset_shard(rank_dataset_name(LABELLED, rank)),
-        config.train.batch_size,
-        True,
-    )
-    unlabelled = None
-    if with_unlabelled:
-        per_step = config.semi.unlabelled_per_batch or config.train.batch_size
-        unlabelled = CyclingShard(
-            ray.train.get_dataset_shard(rank_dataset_name(UNLABELLED, rank)), per_step, False
-        )
+    shards = {}
+    for name in [LABELLED] + ([UNLABELLED] if with_unlabelled else []):
+        slots = pool_slots(config, name, rank)
+        shard = ray.train.get_dataset_shard(rank_dataset_name(name, rank))
+        shards[name] = CyclingShard(shard, slots.per_rank, name == LABELLED, slots=slots)
+    labelled, unlabelled = shards[LABELLED], shards.get(UNLABELLED)
     refiner, bank, gmf_mode = _build_refiner(config, rank)
     # Only the synchronous refiners hold a run-long generator; the actor pool's draws are
     # keyed by each request. The digest is of the states the refiners now hold (a collective).
@@ -351,6 +350,7 @@ def train_worker(loop_config: dict) -> None:
             gather_objects(refiner.generator_state()) if hasattr(refiner, "generator_state") else []
         )
         rng_states = gather_objects(capture_rng_state())
+        skips = gather_objects({name: s.skipped(state.step) for name, s in shards.items()})
         labels = {}
         if bank is not None:
             # Asynchronous: every rank's bank holds every label; synchronous: its own.
@@ -381,10 +381,12 @@ def train_worker(loop_config: dict) -> None:
             "worker_nodes": [row["node"] for row in gathered],
             "gmf_mode": gmf_mode,
             "gmf_generator_digest": generators_digest(generators),
+            DATA_SKIPS: skips,
         }
         if is_rank0:
             history.append({k: v for k, v in metrics.items() if not isinstance(v, list | dict)})
-        # The data position is the step (PositionedDataset); the history rides along.
+        # The data position is the step and each rank's skips (reported in the metrics:
+        # PositionedDataset reads them on the driver); the history rides along.
         stored = {"history": history, RANK_RNG_STATES: rng_states}
         stored |= ({GMF_GENERATORS: generators} if generators else {}) | labels
         _report(state, config, metrics, history, is_rank0, stored, sink)
@@ -481,17 +483,27 @@ def _storage_location(path: str):
     return inner, pyarrow.fs.PyFileSystem(pyarrow.fs.FSSpecHandler(fs))
 
 
-def latest_checkpoint_step(storage: str, run_name: str) -> int:
-    """The step of the run's latest registered checkpoint, 0 when it has none: the step a
-    worker group that starts now restores (Train resumes from the latest checkpoint)."""
+def latest_checkpoint_metrics(storage: str, run_name: str) -> dict:
+    """The metrics reported with the run's latest registered checkpoint, {} when it has
+    none: those of the step a worker group that starts now restores (Train resumes from the
+    latest checkpoint)."""
     path, filesystem = _storage_location(storage)
     try:
         result = ray.train.Result.from_path(f"{path.rstrip('/')}/{run_name}", filesystem)
     except (RuntimeError, OSError):  # no run folder or no snapshot yet
-        return 0
+        return {}
     if result.checkpoint is None:
-        return 0
-    return int((result.metrics or {}).get("step", 0))
+        return {}
+    return dict(result.metrics or {})
+
+
+def data_position(metrics: dict, name: str, rank: int, world: int) -> tuple[int, int]:
+    """(step, skip) a resumed rank's dataset of pool ``name`` starts at, from the metrics of
+    the checkpoint it restores: the step's slots, ``skip`` visits past them (0 without a
+    checkpoint, or from one written for another world size or before skips were kept)."""
+    skips = metrics.get(DATA_SKIPS)
+    skip = int(skips[rank].get(name, 0)) if isinstance(skips, list) and len(skips) == world else 0
+    return int(metrics.get("step", 0)), skip
 
 
 @dataclass(frozen=True)
@@ -517,9 +529,12 @@ class PositionedDataset:
     storage: str
 
     def __call__(self):
-        step = latest_checkpoint_step(self.storage, self.config.run.name)
-        self.ledger.record_data_start.remote(rank_dataset_name(self.name, self.rank), step)
-        return pool_dataset(self.config, self.pools, self.name, self.rank, self.ledger, step)
+        metrics = latest_checkpoint_metrics(self.storage, self.config.run.name)
+        world = self.config.ray.num_workers
+        step, skip = data_position(metrics, self.name, self.rank, world)
+        dataset = rank_dataset_name(self.name, self.rank)
+        self.ledger.record_data_start.remote(dataset, step, skip)
+        return pool_dataset(self.config, self.pools, self.name, self.rank, self.ledger, step, skip)
 
 
 def build_trainer(config: JobConfig, ledger, datasets: dict):
@@ -557,18 +572,19 @@ def build_trainer(config: JobConfig, ledger, datasets: dict):
 
 def evaluate_checkpoint(config: JobConfig, checkpoint) -> dict:
     """Layout metric of the checkpoint's teacher (else student) on ``data.val``, the scans
-    chosen by :func:`omnipq.training.data.validation_scans`."""
-    from omnipq.data.store import read_folder
+    chosen by :func:`omnipq.training.data.validation_scans`.
+
+    Raises:
+        ValueError (no labelled scan left in ``data.val``), OSError (it cannot be read).
+    """
     from omnipq.training.checkpoint import load_model_for_inference
-    from omnipq.training.data import validation_scans
+    from omnipq.training.data import read_validation_scans
     from omnipq.training.predict import evaluate_model
 
     if not config.data.val:
         return {}
     # The same selection and presampling as the local mode, so Ray and local runs compare.
-    scans = validation_scans(read_folder(config.data.val).scans, config.data)
-    if not scans:
-        return {}
+    scans, _ = read_validation_scans(config.data)
     weights = "teacher" if has_teacher(config.semi.method) else "student"
     with checkpoint.as_directory() as folder:
         model, _ = load_model_for_inference(Path(folder) / CHECKPOINT_FILE, "cpu", weights)
@@ -646,7 +662,15 @@ def run_training(
     metrics = dict(result.metrics or {})
     ledger_summary = ray.get(ledger.summary.remote())
     checkpoint = result.checkpoint
-    eval_result = evaluate_checkpoint(config, checkpoint) if evaluate and checkpoint else {}
+    eval_result = {}
+    if evaluate and checkpoint:
+        try:
+            eval_result = evaluate_checkpoint(config, checkpoint)
+        # The val folder was listed before training, and can have gone bad since: the run's
+        # summary (its ledger, its checkpoint) is kept, and says why it has no score.
+        except (ValueError, OSError) as error:
+            log.error("evaluation on %s failed: %s", config.data.val, error)
+            eval_result = {"error": str(error)}
     summary = RunSummary(
         name=config.run.name,
         steps=int(metrics.get("step", 0)),

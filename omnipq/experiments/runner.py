@@ -134,16 +134,15 @@ def evaluate_student(cell_dir: Path) -> dict | None:
     The teacher averages the students of the whole continuation, so while the model is
     still improving it lags the student: both numbers are kept to tell the two apart.
     """
-    from omnipq.data.store import read_folder
     from omnipq.training.checkpoint import checkpoint_has_teacher, load_model_for_inference
-    from omnipq.training.data import validation_scans
+    from omnipq.training.data import read_validation_scans
     from omnipq.training.predict import evaluate_model
 
     checkpoint = cell_dir / "checkpoint.pt"
     if not checkpoint.exists() or not checkpoint_has_teacher(checkpoint):
         return None
     model, config = load_model_for_inference(checkpoint, "cpu", "student")
-    scans = validation_scans(read_folder(config.data.val).scans, config.data)
+    scans, _ = read_validation_scans(config.data)
     result = evaluate_model(model, scans, config.model, config.eval).as_dict()
     write_text_atomically(cell_dir / STUDENT_EVAL, json.dumps(result, indent=2))
     return result

@@ -26,7 +26,7 @@ from omnipq.data.preprocess import (
     select_points,
 )
 from omnipq.data.scan import Scan
-from omnipq.data.store import read_folder
+from omnipq.data.store import FolderReport, read_folder
 from omnipq.seeds import derived_seed, scan_key
 from omnipq.training.records import StepInputs
 
@@ -156,6 +156,31 @@ def validation_scans(scans: Sequence[Scan], data: DataConfig) -> list[Scan]:
     return val[: data.max_val_scans] if data.max_val_scans > 0 else val
 
 
+def read_validation_scans(
+    data: DataConfig, progress: bool = False
+) -> tuple[list[Scan], FolderReport]:
+    """Read ``data.val`` and choose its :func:`validation_scans`.
+
+    Raises:
+        ValueError naming the folder when it holds no labelled scan to score (every file bad
+            or without walls): a run validated on nothing would report no number at all.
+    """
+    report = read_folder(data.val, progress=progress)
+    scans = validation_scans(report.scans, data)
+    if not scans:
+        unlabelled = report.num_ok
+        first = (
+            f"; first bad file {report.errors[0][0]}: {report.errors[0][1]}"
+            if report.errors
+            else ""
+        )
+        raise ValueError(
+            f"{data.val}: no labelled scan to validate on ({len(report.errors)} bad files, "
+            f"{unlabelled} scans without walls){first}"
+        )
+    return scans, report
+
+
 def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
     """Read train / unlabelled / val through the store and apply the label split.
 
@@ -201,9 +226,8 @@ def load_local_data(config: JobConfig, progress: bool = False) -> LocalData:
             raise ValueError(f"semi.method = {method!r} but there are no unlabelled scans")
     val_scans: list[Scan] = []
     if data.val:
-        report = read_folder(data.val, progress=progress)
+        val_scans, report = read_validation_scans(data, progress)
         bad += report.errors
-        val_scans = validation_scans(report.scans, data)
     return LocalData(tuple(labelled), tuple(unlabelled), tuple(val_scans), tuple(bad))
 
 
