@@ -112,7 +112,7 @@ def _count_worker(loop_config: dict) -> None:
     start = time.perf_counter()
     count, warm_start, warm_count = 0, None, 0
     while True:
-        student, _ = shard.next()
+        student = shard.next().student
         if shard.passes > 0:  # the next pass began: the streamed one (all its epochs) is complete
             break
         count += student.size

@@ -425,14 +425,14 @@ def test_convert_skips_a_second_input_with_the_same_scan_id(tmp_path):
     kept = read_scan(str(tmp_path / "out" / "room.npz"))
     np.testing.assert_allclose(kept.points, first, atol=1e-6)  # the first input, untouched
 
-    # Room.npy names the same file as room.npz on a case-insensitive file system.
-    np.save(src / "Room.npy", second.astype(np.float32))
+    # Room.xyz's scan names the same file as room's on a case-insensitive file system.
+    np.savetxt(src / "Room.xyz", second)
     report = convert_scans("pointcloud", src, str(tmp_path / "out2"))
     assert sorted(Path(p).name for p in report.written) == ["Room.npz"]
     assert sorted(Path(s).name for s, _ in report.skipped) == ["room.npy", "room.ply"]
     reasons = dict(report.skipped)
     assert "'room' was already written from" in reasons[str(src / "room.npy")]
-    assert "Room.npy (as 'Room')" in reasons[str(src / "room.npy")]
+    assert "Room.xyz (as 'Room')" in reasons[str(src / "room.npy")]
 
 
 def test_training_imports_without_open3d_and_its_use_names_the_missing_package():

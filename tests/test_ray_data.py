@@ -17,11 +17,13 @@ from omnipq.data.scan import Scan  # noqa: E402
 from omnipq.data.store import write_scan  # noqa: E402
 from omnipq.distributed.data import (  # noqa: E402
     CyclingShard,
+    DataLead,
     RankSlots,
     Visit,
     data_start,
     epoch_order,
     labelled_split,
+    lead_skip,
     passes_for_run,
     prepare_block,
     prepare_row,
@@ -292,6 +294,23 @@ def test_pool_bigger_than_object_store_streams(big_pool, tmp_path):
         ]
     finally:
         ray.shutdown()
+
+
+def test_a_lead_holds_only_for_the_slots_it_was_counted_in():
+    slots = RankSlots(1, 2, 3)
+    leads = [{"labelled": [3, 0]}, {"labelled": [3, 2], "unlabelled": DataLead(3, 5)}]
+    assert lead_skip(leads, "labelled", slots) == 2
+    assert lead_skip(json.loads(json.dumps(leads)), "unlabelled", slots) == 5  # from metrics
+    assert lead_skip(leads, "labelled", RankSlots(1, 2, 4)) == 0  # another batch size
+    assert lead_skip(leads, "labelled", RankSlots(1, 3, 3)) == 0  # another world size
+    assert lead_skip(leads[:1], "labelled", RankSlots(0, 1, 3)) == 0  # rank 0 had no lead
+    assert lead_skip(None, "labelled", slots) == 0  # no checkpoint, or one before leads
+    assert lead_skip([{}, {}], "unlabelled", slots) == 0
+    # Before its first batch a resumed shard reports the lead its dataset started with.
+    assert CyclingShard(None, 3, True, slots=slots, start_skip=2).skipped(7) == 2
+    assert CyclingShard(None, 3, True, shuffle_buffer=8, slots=slots).skipped(7) == 0
+    with pytest.raises(ValueError, match="needs the rank's slots"):
+        scan_dataset(["a.npz"], None, 8, 0, True, False, RayConfig(), skip=1)
 
 
 def test_a_resumed_rank_reads_on_past_the_bad_files_it_met(tmp_path):

@@ -330,6 +330,8 @@ def scan_dataset(
     its first ``skip`` (the lead a resumed rank had taken over its slots, by the bad files it
     had met: :meth:`CyclingShard.skipped`). Each row keeps its visit's index in the order.
     """
+    if skip and slots is None:
+        raise ValueError(f"skip={skip} needs the rank's slots: a skip is past one rank's slots")
     visits = list(enumerate(epoch_order(paths, num_passes, base_seed)))[start:]
     if slots is not None:
         visits = rank_visits(visits, slots)[skip:]
@@ -381,6 +383,28 @@ def ordered_ingest_options():
     options = TrainDataConfig.default_ingest_options()
     options.preserve_order = True
     return options
+
+
+class DataLead(NamedTuple):
+    """How far one rank's reads of one pool ran ahead of its slots at a checkpoint
+    (:meth:`CyclingShard.skipped`), with the slots' width it was counted in: a lead only
+    holds for the same slots (another ``batch_size`` lays the order out otherwise)."""
+
+    per_rank: int
+    skip: int
+
+
+def lead_skip(leads, name: str, slots: RankSlots) -> int:
+    """The visits rank ``slots.rank`` of pool ``name`` starts past its slots, from a
+    checkpoint's leads (a list over the ranks of ``{pool: DataLead}``, as JSON or not).
+    0 without them, and for a checkpoint of another world size or other slots."""
+    if not isinstance(leads, list | tuple) or len(leads) != slots.world:
+        return 0
+    entry = leads[slots.rank].get(name)
+    if entry is None:
+        return 0
+    lead = DataLead(*entry)
+    return lead.skip if lead.per_rank == slots.per_rank else 0
 
 
 def pool_slots(config: JobConfig, name: str, rank: int) -> RankSlots:
@@ -505,11 +529,12 @@ class CyclingShard:
 
     ``passes`` counts completed passes; a pass holds as many epochs of the pool as the run
     needs (:func:`pool_dataset`), so a second pass (the same visits again) only comes after
-    the capped number of epochs (:func:`passes_for_run`). The data position is not kept
-    here: a resumed worker group gets datasets that start where its checkpoint's step left
-    the seeded order (``PositionedDataset`` in ``omnipq.distributed.trainer``). All ranks
-    get as many visits (:func:`rank_visits`), so every rank starts its next pass at the
-    same step and their epochs stay in lockstep.
+    the capped number of epochs (:func:`passes_for_run`). The data position is the step and
+    the rank's lead over its slots (:meth:`skipped`): a resumed worker group gets datasets
+    that start there (``PositionedDataset`` in ``omnipq.distributed.trainer``), and
+    ``start_skip`` is the lead its dataset started with. All ranks get as many visits
+    (:func:`rank_visits`), so every rank starts its next pass at the same step and their
+    epochs stay in lockstep.
     """
 
     def __init__(
@@ -519,12 +544,14 @@ class CyclingShard:
         labelled: bool,
         shuffle_buffer: int = 0,
         slots: RankSlots | None = None,
+        start_skip: int = 0,
     ):
         self.shard = shard
         self.batch_size = batch_size
         self.collate = ViewsCollate(labelled)
         self.shuffle_buffer = shuffle_buffer
         self.slots = slots
+        self.start_skip = start_skip
         self.passes = 0
         self.batches_in_pass = 0
         self.last_visit = -1  # the furthest visit of the seeded order read in this pass
@@ -535,12 +562,16 @@ class CyclingShard:
         the bad files it met (their rows were dropped), by which it runs ahead of its slots.
 
         A resumed dataset starts that far past the slots of ``steps`` (``pool_dataset``'s
-        ``skip``), so the redone steps take the batches they took before. 0 without
-        ``slots``, and once a pass started over or the order wrapped (a run longer than the
-        capped epochs): there the position no longer follows the steps, as before.
+        ``skip``), so the redone steps take the batches they took before. Before the first
+        batch, the lead it started with. 0 without ``slots``, with a shuffle buffer (rows
+        then come up to a buffer ahead), and once a pass started over (past the spare epoch
+        of the order: more bad visits than it holds, or a run longer than the capped epochs)
+        or the order wrapped: there the position no longer follows the steps.
         """
-        if self.slots is None or self.passes > 0:
+        if self.slots is None or self.passes > 0 or self.shuffle_buffer > 0:
             return 0
+        if self.last_visit < 0:
+            return self.start_skip
         ahead = rank_visits_through(self.last_visit, self.slots) - steps * self.slots.per_rank
         return max(0, ahead)
 

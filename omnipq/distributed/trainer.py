@@ -33,7 +33,9 @@ from omnipq.distributed.data import (
     LABELLED,
     UNLABELLED,
     CyclingShard,
+    DataLead,
     ScanPools,
+    lead_skip,
     ordered_ingest_options,
     pool_dataset,
     pool_slots,
@@ -58,8 +60,9 @@ RANK_SEED_STRIDE = 7919  # per-rank offset of the step generator's seed
 # The checkpoint's ``extra`` key of the synchronous refiners' RNG states, one per rank.
 GMF_GENERATORS = "gmf_generators"
 RANK_RNG_STATES = "rank_rng_states"  # each rank's global python/numpy/torch generators
-# The reported metric of each rank's lead over its data slots, {pool: visits}, rank order
-# (the bad files it met: CyclingShard.skipped); the driver starts a resumed group past it.
+# Each rank's lead over its data slots, {pool: DataLead}, rank order (the bad files it met:
+# CyclingShard.skipped), in the reported metrics (the driver starts a resumed group's
+# datasets past it) and in the checkpoint (a restored rank reports it until it reads on).
 DATA_SKIPS = "data_skips"
 # GMF's label state has one entry per rank under omnipq.semi.refiner's checkpoint keys: the
 # bank's labels and, with a delivery schedule, the refits taken and not yet handed over.
@@ -312,7 +315,8 @@ def train_worker(loop_config: dict) -> None:
     for name in [LABELLED] + ([UNLABELLED] if with_unlabelled else []):
         slots = pool_slots(config, name, rank)
         shard = ray.train.get_dataset_shard(rank_dataset_name(name, rank))
-        shards[name] = CyclingShard(shard, slots.per_rank, name == LABELLED, slots=slots)
+        skip = lead_skip(extra.get(DATA_SKIPS), name, slots)  # where PositionedDataset began
+        shards[name] = CyclingShard(shard, slots.per_rank, name == LABELLED, 0, slots, skip)
     labelled, unlabelled = shards[LABELLED], shards.get(UNLABELLED)
     refiner, bank, gmf_mode = _build_refiner(config, rank)
     # Only the synchronous refiners hold a run-long generator; the actor pool's draws are
@@ -350,7 +354,10 @@ def train_worker(loop_config: dict) -> None:
             gather_objects(refiner.generator_state()) if hasattr(refiner, "generator_state") else []
         )
         rng_states = gather_objects(capture_rng_state())
-        skips = gather_objects({name: s.skipped(state.step) for name, s in shards.items()})
+        skips = gather_objects(
+            # Plain lists: the checkpoint is loaded with weights_only=True.
+            {n: list(DataLead(s.slots.per_rank, s.skipped(state.step))) for n, s in shards.items()}
+        )
         labels = {}
         if bank is not None:
             # Asynchronous: every rank's bank holds every label; synchronous: its own.
@@ -385,9 +392,9 @@ def train_worker(loop_config: dict) -> None:
         }
         if is_rank0:
             history.append({k: v for k, v in metrics.items() if not isinstance(v, list | dict)})
-        # The data position is the step and each rank's skips (reported in the metrics:
-        # PositionedDataset reads them on the driver); the history rides along.
-        stored = {"history": history, RANK_RNG_STATES: rng_states}
+        # The data position is the step and each rank's skips (in the metrics for
+        # PositionedDataset on the driver, in the checkpoint for the restored ranks).
+        stored = {"history": history, RANK_RNG_STATES: rng_states, DATA_SKIPS: skips}
         stored |= ({GMF_GENERATORS: generators} if generators else {}) | labels
         _report(state, config, metrics, history, is_rank0, stored, sink)
         last_reported = state.step
@@ -497,15 +504,6 @@ def latest_checkpoint_metrics(storage: str, run_name: str) -> dict:
     return dict(result.metrics or {})
 
 
-def data_position(metrics: dict, name: str, rank: int, world: int) -> tuple[int, int]:
-    """(step, skip) a resumed rank's dataset of pool ``name`` starts at, from the metrics of
-    the checkpoint it restores: the step's slots, ``skip`` visits past them (0 without a
-    checkpoint, or from one written for another world size or before skips were kept)."""
-    skips = metrics.get(DATA_SKIPS)
-    skip = int(skips[rank].get(name, 0)) if isinstance(skips, list) and len(skips) == world else 0
-    return int(metrics.get("step", 0)), skip
-
-
 @dataclass(frozen=True)
 class PositionedDataset:
     """The dataset factory Train calls each time it starts a worker group (the first and
@@ -529,9 +527,12 @@ class PositionedDataset:
     storage: str
 
     def __call__(self):
+        # The restored step's slots, and past them the rank's lead (lead_skip: 0 without a
+        # checkpoint, or for one of other slots or written before leads were kept).
         metrics = latest_checkpoint_metrics(self.storage, self.config.run.name)
-        world = self.config.ray.num_workers
-        step, skip = data_position(metrics, self.name, self.rank, world)
+        step = int(metrics.get("step", 0))
+        slots = pool_slots(self.config, self.name, self.rank)
+        skip = lead_skip(metrics.get(DATA_SKIPS), self.name, slots)
         dataset = rank_dataset_name(self.name, self.rank)
         self.ledger.record_data_start.remote(dataset, step, skip)
         return pool_dataset(self.config, self.pools, self.name, self.rank, self.ledger, step, skip)
@@ -593,18 +594,20 @@ def evaluate_checkpoint(config: JobConfig, checkpoint) -> dict:
 
 
 def check_inputs(config: JobConfig, evaluate: bool = True) -> ScanPools:
-    """The job's pools, and its val folder listed when the run is evaluated: a missing
-    folder or a pool without labelled scans fails here, before the cluster does any work,
-    not after hours of training.
+    """The job's pools, and its val folder read when the run is evaluated: a missing
+    folder, a pool without labelled scans or a val folder without one fails here, before
+    the cluster does any work, not after hours of training.
 
     Raises:
         ScanError naming the folder, ValueError for pools that cannot be used together.
     """
     from omnipq.data.store import list_scan_paths
+    from omnipq.training.data import read_validation_scans
 
     pools = resolve_pools(config.data, config.semi.method)
     if evaluate and config.data.val:
         list_scan_paths(config.data.val)
+        read_validation_scans(config.data)  # a val set is small; read again after the fit
     return pools
 
 
@@ -661,6 +664,8 @@ def run_training(
     seconds = time.perf_counter() - started
     metrics = dict(result.metrics or {})
     ledger_summary = ray.get(ledger.summary.remote())
+    from omnipq.training.data import NoValidationScans
+
     checkpoint = result.checkpoint
     eval_result = {}
     if evaluate and checkpoint:
@@ -668,7 +673,7 @@ def run_training(
             eval_result = evaluate_checkpoint(config, checkpoint)
         # The val folder was listed before training, and can have gone bad since: the run's
         # summary (its ledger, its checkpoint) is kept, and says why it has no score.
-        except (ValueError, OSError) as error:
+        except (NoValidationScans, OSError) as error:
             log.error("evaluation on %s failed: %s", config.data.val, error)
             eval_result = {"error": str(error)}
     summary = RunSummary(

@@ -156,14 +156,18 @@ def validation_scans(scans: Sequence[Scan], data: DataConfig) -> list[Scan]:
     return val[: data.max_val_scans] if data.max_val_scans > 0 else val
 
 
+class NoValidationScans(ValueError):
+    """A val folder that holds no labelled scan to score."""
+
+
 def read_validation_scans(
     data: DataConfig, progress: bool = False
 ) -> tuple[list[Scan], FolderReport]:
     """Read ``data.val`` and choose its :func:`validation_scans`.
 
     Raises:
-        ValueError naming the folder when it holds no labelled scan to score (every file bad
-            or without walls): a run validated on nothing would report no number at all.
+        NoValidationScans naming the folder when it holds no labelled scan to score (every
+            file bad or without walls): a run validated on nothing would report no number.
     """
     report = read_folder(data.val, progress=progress)
     scans = validation_scans(report.scans, data)
@@ -174,7 +178,7 @@ def read_validation_scans(
             if report.errors
             else ""
         )
-        raise ValueError(
+        raise NoValidationScans(
             f"{data.val}: no labelled scan to validate on ({len(report.errors)} bad files, "
             f"{unlabelled} scans without walls){first}"
         )
