@@ -316,7 +316,9 @@ def train_worker(loop_config: dict) -> None:
         slots = pool_slots(config, name, rank)
         shard = ray.train.get_dataset_shard(rank_dataset_name(name, rank))
         skip = lead_skip(extra.get(DATA_SKIPS), name, slots)  # where PositionedDataset began
-        shards[name] = CyclingShard(shard, slots.per_rank, name == LABELLED, 0, slots, skip)
+        shards[name] = CyclingShard(
+            shard, slots.per_rank, name == LABELLED, slots=slots, start_skip=skip
+        )
     labelled, unlabelled = shards[LABELLED], shards.get(UNLABELLED)
     refiner, bank, gmf_mode = _build_refiner(config, rank)
     # Only the synchronous refiners hold a run-long generator; the actor pool's draws are
@@ -576,7 +578,8 @@ def evaluate_checkpoint(config: JobConfig, checkpoint) -> dict:
     chosen by :func:`omnipq.training.data.validation_scans`.
 
     Raises:
-        ValueError (no labelled scan left in ``data.val``), OSError (it cannot be read).
+        NoValidationScans (no labelled scan left in ``data.val``), OSError (it cannot be
+        read).
     """
     from omnipq.training.checkpoint import load_model_for_inference
     from omnipq.training.data import read_validation_scans
@@ -601,12 +604,10 @@ def check_inputs(config: JobConfig, evaluate: bool = True) -> ScanPools:
     Raises:
         ScanError naming the folder, ValueError for pools that cannot be used together.
     """
-    from omnipq.data.store import list_scan_paths
     from omnipq.training.data import read_validation_scans
 
     pools = resolve_pools(config.data, config.semi.method)
     if evaluate and config.data.val:
-        list_scan_paths(config.data.val)
         read_validation_scans(config.data)  # a val set is small; read again after the fit
     return pools
 
@@ -664,11 +665,11 @@ def run_training(
     seconds = time.perf_counter() - started
     metrics = dict(result.metrics or {})
     ledger_summary = ray.get(ledger.summary.remote())
-    from omnipq.training.data import NoValidationScans
-
     checkpoint = result.checkpoint
     eval_result = {}
     if evaluate and checkpoint:
+        from omnipq.training.data import NoValidationScans
+
         try:
             eval_result = evaluate_checkpoint(config, checkpoint)
         # The val folder was listed before training, and can have gone bad since: the run's

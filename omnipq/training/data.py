@@ -171,8 +171,7 @@ def read_validation_scans(
     """
     report = read_folder(data.val, progress=progress)
     scans = validation_scans(report.scans, data)
-    if not scans:
-        unlabelled = report.num_ok
+    if not scans:  # every scan read had no walls
         first = (
             f"; first bad file {report.errors[0][0]}: {report.errors[0][1]}"
             if report.errors
@@ -180,7 +179,7 @@ def read_validation_scans(
         )
         raise NoValidationScans(
             f"{data.val}: no labelled scan to validate on ({len(report.errors)} bad files, "
-            f"{unlabelled} scans without walls){first}"
+            f"{report.num_ok} scans without walls){first}"
         )
     return scans, report
 
