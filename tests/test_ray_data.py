@@ -89,9 +89,46 @@ def test_a_visits_views_depend_on_the_seed_scan_and_epoch_only(tmp_path):
 
 def test_passes_for_run_covers_the_run():
     # 100 steps x 8 scans (2 ranks x batch 4) over 30 files: 27 epochs, plus one spare.
-    assert passes_for_run(30, 8, 100) == 28
+    assert passes_for_run(30, 8, 100, bad_allowance=0) == 28
+    # Sized for a third of 33 files bad: 800 visits of 22 good ones an epoch, 37 epochs + 1.
+    assert passes_for_run(33, 8, 100) == 38
     assert passes_for_run(30, 8, 100, cap=10) == 10
     assert passes_for_run(0, 8, 100) == 1 and passes_for_run(1000, 4, 1) == 2
+    with pytest.raises(ValueError, match="bad_allowance"):
+        passes_for_run(30, 8, 100, bad_allowance=1)
+
+
+@pytest.mark.parametrize(
+    ("pool_size", "world", "per_rank", "num_steps"),
+    [(40, 2, 2, 200), (37, 3, 2, 150), (101, 4, 1, 500), (16, 1, 4, 60)],
+)
+def test_the_order_feeds_every_rank_a_whole_run_past_its_bad_files(
+    pool_size, world, per_rank, num_steps
+):
+    """With a quarter of the pool bad, each rank's slots of the order hold at least the run's
+    good visits, so no rank starts its pass over (where a restore would leave the run's
+    path); counted by brute force over the visits, for several bad sets."""
+    paths = [f"scan{i:03d}.npz" for i in range(pool_size)]
+    per_step = world * per_rank
+    needed = num_steps * per_rank
+
+    def shortest(passes: int, bad: set[str]) -> int:
+        """The fewest good visits any rank's slots hold in ``passes`` epochs."""
+        order = epoch_order(paths, passes, seed=3)
+        return min(
+            sum(v.path not in bad for v in rank_visits(order, RankSlots(rank, world, per_rank)))
+            for rank in range(world)
+        )
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        num_bad = pool_size // 4
+        bad = {paths[i] for i in rng.choice(pool_size, num_bad, replace=False)}
+        assert shortest(passes_for_run(pool_size, per_step, num_steps), bad) >= needed
+        # The one spare epoch alone does not hold them: the allowance is what keeps them.
+        assert (
+            shortest(passes_for_run(pool_size, per_step, num_steps, bad_allowance=0), bad) < needed
+        )
 
 
 def test_data_start_is_the_scans_the_group_consumed():

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, TypeVar
@@ -298,12 +299,37 @@ def rank_visits_through(index: int, slots: RankSlots) -> int:
     return steps * slots.per_rank + mine
 
 
-def passes_for_run(pool_size: int, scans_per_step: int, num_steps: int, cap: int = 64) -> int:
+# The share of a pool's files the seeded order is sized to hold bad (unreadable, or no scan):
+# it holds 1 / (1 - share) times the epochs the run consumes, plus one. A rank reads past its
+# bad visits within its own slots, and the ranks meet the bad files unevenly; sized for a
+# third, a pool with up to a quarter of its files bad leaves every rank's slots a whole run of
+# good visits with a wide margin (tests/test_ray_data.py counts it), so no rank starts its
+# pass over and a restore keeps the data position (:meth:`CyclingShard.skipped`). A worse pool
+# is a broken one, not a few corrupt scans: it still trains, but a restore leaves the path.
+BAD_FILE_ALLOWANCE = 1 / 3
+
+
+def passes_for_run(
+    pool_size: int,
+    scans_per_step: int,
+    num_steps: int,
+    cap: int = 64,
+    bad_allowance: float = BAD_FILE_ALLOWANCE,
+) -> int:
     """Epochs one streamed pass must hold to feed ``num_steps`` steps of the whole worker group
-    (``scans_per_step`` summed over the ranks), plus one for ``drop_last`` and restarts."""
+    (``scans_per_step`` summed over the ranks) with ``bad_allowance`` of the pool's files bad,
+    plus one for ``drop_last`` and restarts.
+
+    Extra epochs cost nothing but a few bytes a visit: the order is the same prefix whatever
+    the number of epochs (:func:`epoch_order`), and a streamed pass prepares only the visits
+    read and a few blocks ahead of them.
+    """
+    if not 0 <= bad_allowance < 1:
+        raise ValueError(f"bad_allowance must lie in [0, 1), got {bad_allowance}")
     if pool_size <= 0:
         return 1
-    return max(1, min(cap, -(-num_steps * scans_per_step // pool_size) + 1))
+    good_per_epoch = pool_size * (1 - bad_allowance)
+    return max(1, min(cap, math.ceil(num_steps * scans_per_step / good_per_epoch) + 1))
 
 
 def scan_dataset(
@@ -564,8 +590,9 @@ class CyclingShard:
         A resumed dataset starts that far past the slots of ``steps`` (``pool_dataset``'s
         ``skip``), so the redone steps take the batches they took before. Before the first
         batch, the lead it started with. 0 without ``slots``, with a shuffle buffer (rows
-        then come up to a buffer ahead), and once a pass started over (past the spare epoch
-        of the order: more bad visits than it holds, or a run longer than the capped epochs)
+        then come up to a buffer ahead), and once a pass started over (past the order's
+        spare epochs, sized by :data:`BAD_FILE_ALLOWANCE`, or a run longer than the capped
+        epochs)
         or the order wrapped: there the position no longer follows the steps.
         """
         if self.slots is None or self.passes > 0 or self.shuffle_buffer > 0:
