@@ -16,6 +16,7 @@ from omnipq.config import DataConfig, RayConfig  # noqa: E402
 from omnipq.data.scan import Scan  # noqa: E402
 from omnipq.data.store import write_scan  # noqa: E402
 from omnipq.distributed.data import (  # noqa: E402
+    MAX_ORDER_VISITS,
     CyclingShard,
     DataLead,
     RankSlots,
@@ -93,6 +94,11 @@ def test_passes_for_run_covers_the_run():
     # Sized for a third of 33 files bad: 800 visits of 22 good ones an epoch, 37 epochs + 1.
     assert passes_for_run(33, 8, 100) == 38
     assert passes_for_run(30, 8, 100, cap=10) == 10
+    # A few labelled scans for a long run fit whole (1000 epochs, 1501 with the allowance:
+    # 24016 visits); a large pool's order stops at 64 epochs.
+    assert passes_for_run(16, 8, 2000) == 1501
+    assert passes_for_run(10_000, 64, 100_000) == 64
+    assert passes_for_run(16, 8, 100_000) == MAX_ORDER_VISITS // 16
     assert passes_for_run(0, 8, 100) == 1 and passes_for_run(1000, 4, 1) == 2
     with pytest.raises(ValueError, match="bad_allowance"):
         passes_for_run(30, 8, 100, bad_allowance=1)

@@ -309,16 +309,25 @@ def rank_visits_through(index: int, slots: RankSlots) -> int:
 BAD_FILE_ALLOWANCE = 1 / 3
 
 
+# The order is held as a list of visits that each rank's dataset hands Ray Data (a block per
+# ``scans_per_block`` visits), so its length is bounded: at most 64 epochs, or more for a small
+# pool, up to this many visits. A few labelled scans trained for thousands of steps (the
+# semi-supervised case: 16 scans, 2000 steps of 8 take 1000 epochs) fit whole, so their run
+# keeps its data position to the end; a run that needs more starts its order over.
+MAX_ORDER_VISITS = 100_000
+
+
 def passes_for_run(
     pool_size: int,
     scans_per_step: int,
     num_steps: int,
-    cap: int = 64,
+    cap: int | None = None,
     bad_allowance: float = BAD_FILE_ALLOWANCE,
 ) -> int:
     """Epochs one streamed pass must hold to feed ``num_steps`` steps of the whole worker group
     (``scans_per_step`` summed over the ranks) with ``bad_allowance`` of the pool's files bad,
-    plus one for ``drop_last`` and restarts.
+    plus one for ``drop_last`` and restarts; at most ``cap`` (by default 64, or as many as
+    :data:`MAX_ORDER_VISITS` allows for a small pool).
 
     Extra epochs cost nothing but a few bytes a visit: the order is the same prefix whatever
     the number of epochs (:func:`epoch_order`), and a streamed pass prepares only the visits
@@ -328,6 +337,8 @@ def passes_for_run(
         raise ValueError(f"bad_allowance must lie in [0, 1), got {bad_allowance}")
     if pool_size <= 0:
         return 1
+    if cap is None:
+        cap = max(64, MAX_ORDER_VISITS // pool_size)
     good_per_epoch = pool_size * (1 - bad_allowance)
     return max(1, min(cap, math.ceil(num_steps * scans_per_step / good_per_epoch) + 1))
 
@@ -591,8 +602,8 @@ class CyclingShard:
         ``skip``), so the redone steps take the batches they took before. Before the first
         batch, the lead it started with. 0 without ``slots``, with a shuffle buffer (rows
         then come up to a buffer ahead), and once a pass started over (past the order's
-        spare epochs, sized by :data:`BAD_FILE_ALLOWANCE`, or a run longer than the capped
-        epochs)
+        spare epochs, sized by :data:`BAD_FILE_ALLOWANCE`, or a run longer than the order
+        holds, :func:`passes_for_run`)
         or the order wrapped: there the position no longer follows the steps.
         """
         if self.slots is None or self.passes > 0 or self.shuffle_buffer > 0:
