@@ -329,9 +329,9 @@ def passes_for_run(
     plus one for ``drop_last`` and restarts; at most ``cap`` (by default 64, or as many as
     :data:`MAX_ORDER_VISITS` allows for a small pool).
 
-    Extra epochs cost nothing but a few bytes a visit: the order is the same prefix whatever
-    the number of epochs (:func:`epoch_order`), and a streamed pass prepares only the visits
-    read and a few blocks ahead of them.
+    Extra epochs leave the run's path as it is, since the order is the same prefix whatever
+    the number of epochs (:func:`epoch_order`), and cost only their entries in each rank's
+    list of visits: a streamed pass prepares only the visits read and a few blocks ahead.
     """
     if not 0 <= bad_allowance < 1:
         raise ValueError(f"bad_allowance must lie in [0, 1), got {bad_allowance}")
