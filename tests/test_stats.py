@@ -126,6 +126,52 @@ def test_lower_bound_is_where_the_shifted_test_stops_rejecting():
     assert permutation_test(treated, control, margin=result.lower_bound - 1e-6).p_value <= 0.05
 
 
+@pytest.mark.parametrize("chunk", [1, 3, 17])
+def test_relabellings_streamed_in_chunks_give_the_whole_enumerations_answer(monkeypatch, chunk):
+    """The p-value and the bound do not depend on how the relabellings are chunked: small
+    chunks against one chunk holding all of them, unstratified and across strata (where a
+    chunk of the largest stratum is combined with every choice of the others)."""
+    from omnipq.experiments import stats
+
+    designs = [(*CASES[0], None, None), (*CASES[2], None, None)]
+    designs.append(
+        (
+            [24.0, 27.5, 22.0, 30.0],
+            [20.0, 25.0, 21.5, 26.0, 19.0, 23.0],
+            [0, 1, 1, 2],
+            [0, 0, 0, 1, 3, 3],
+        )
+    )
+    designs.append(
+        (
+            [21.0, 26.0, 31.0],
+            [20.0, 19.0, 25.0, 24.0, 23.0, 30.0, 29.0],
+            [0, 1, 2],
+            [0, 0, 1, 1, 1, 2, 2],
+        )
+    )
+    for treated, control, t_strata, c_strata in designs:
+        whole = permutation_test(treated, control, t_strata, c_strata, margin=0.5)
+        monkeypatch.setattr(stats, "CHUNK", chunk)
+        chunked = permutation_test(treated, control, t_strata, c_strata, margin=0.5)
+        monkeypatch.undo()
+        assert chunked.p_value == pytest.approx(whole.p_value, abs=1e-12)
+        assert chunked.lower_bound == whole.lower_bound
+        assert chunked.num_relabellings == whole.num_relabellings
+
+
+def test_a_design_of_millions_of_relabellings_is_enumerated_whole():
+    # Ten method runs against fifteen controls, as the main claim's: C(25, 10) = 3268760,
+    # in four chunks; its shifted test stops rejecting at its bound, as a smaller one's.
+    rng = np.random.default_rng(3)
+    treated, control = rng.normal(28.0, 4.0, 10), rng.normal(25.0, 4.0, 15)
+    result = permutation_test(treated, control)
+    assert result.num_relabellings == math.comb(25, 10)
+    assert result.lower_bound < result.difference
+    assert permutation_test(treated, control, margin=result.lower_bound + 1e-6).p_value > 0.05
+    assert permutation_test(treated, control, margin=result.lower_bound - 1e-6).p_value <= 0.05
+
+
 def test_a_design_too_small_for_the_level_has_no_lower_bound():
     # 2 against 2: 6 relabellings, so no p-value reaches 0.05.
     result = permutation_test([10.0, 11.0], [0.0, 1.0])

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from statistics import NormalDist
 from typing import NamedTuple
 
@@ -31,7 +31,10 @@ import numpy as np
 # statistic counts as reaching it (ties count towards the p-value, the conservative side).
 TIE_TOLERANCE = 1e-9
 # Relabellings enumerated at most; a design with more is an error, not a silent sample.
-MAX_RELABELLINGS = 2_000_000
+# They are streamed in chunks of about CHUNK, so memory stays bounded whatever their number
+# and the cap bounds only the time.
+MAX_RELABELLINGS = 200_000_000
+CHUNK = 1 << 20
 
 
 class Comparison(NamedTuple):
@@ -56,7 +59,7 @@ class Comparison(NamedTuple):
 
 
 class _Relabellings(NamedTuple):
-    """Every allowed relabelling r of the runs, flattened to (R,) arrays.
+    """A chunk of the allowed relabellings r of the runs, as (R,) arrays.
 
     sums: the values of the runs r labels treated, summed.
     kept: how many of those runs are treated in the observed labels (j_r; the observed
@@ -67,23 +70,50 @@ class _Relabellings(NamedTuple):
     kept: np.ndarray
 
 
-def _relabellings(values: np.ndarray, treated: np.ndarray, strata: np.ndarray) -> _Relabellings:
+def _choices(
+    members: np.ndarray, was_treated: np.ndarray, k: int, rows: int = CHUNK
+) -> Iterator[_Relabellings]:
+    """The C(n, k) choices of k of a stratum's n runs (members: (n,) values; was_treated:
+    (n,) 0/1), in chunks of at most ``rows``."""
+    picks = itertools.combinations(range(len(members)), k)
+    while True:
+        flat = np.fromiter(
+            itertools.chain.from_iterable(itertools.islice(picks, rows)), dtype=np.int64
+        )
+        if flat.size == 0:
+            return
+        index = flat.reshape(-1, k)
+        yield _Relabellings(members[index].sum(axis=1), was_treated[index].sum(axis=1))
+
+
+def _relabellings(
+    values: np.ndarray, treated: np.ndarray, strata: np.ndarray
+) -> Iterator[_Relabellings]:
     """values: (N,) scores; treated: (N,) bool; strata: (N,) labels. Within a stratum of n
     runs with k treated, each of the C(n, k) choices is a relabelling; strata combine as
-    their product, so sums and counts are outer sums of the per-stratum ones, flattened."""
-    sums, kept = np.zeros(1), np.zeros(1, dtype=np.int64)
+    their product, so sums and counts are outer sums of the per-stratum ones. All strata
+    but the one with the most choices are combined whole; that one is streamed in chunks,
+    each combined with the rest, so only a chunk times the rest is ever held."""
+    groups = []
     for label in np.unique(strata):
         inside = strata == label
-        members, was_treated = values[inside], treated[inside].astype(np.int64)
-        k = int(was_treated.sum())
-        if k == 0:  # one relabelling, the empty choice: it adds 0 to every sum and count
-            continue
-        picks = itertools.combinations(range(len(members)), k)
-        index = np.fromiter(itertools.chain.from_iterable(picks), dtype=np.int64).reshape(-1, k)
-        s, j = members[index].sum(axis=1), was_treated[index].sum(axis=1)
-        sums = (sums[:, None] + s[None, :]).ravel()
-        kept = (kept[:, None] + j[None, :]).ravel()
-    return _Relabellings(sums, kept)
+        k = int(treated[inside].sum())
+        if k > 0:  # k == 0: one relabelling, the empty choice, adding 0 to every sum
+            groups.append((values[inside], treated[inside].astype(np.int64), k))
+    if not groups:
+        yield _Relabellings(np.zeros(1), np.zeros(1, dtype=np.int64))
+        return
+    groups.sort(key=lambda g: math.comb(len(g[0]), g[2]))
+    rest_sums, rest_kept = np.zeros(1), np.zeros(1, dtype=np.int64)
+    for members, was_treated, k in groups[:-1]:
+        for chunk in _choices(members, was_treated, k):
+            rest_sums = (rest_sums[:, None] + chunk.sums[None, :]).ravel()
+            rest_kept = (rest_kept[:, None] + chunk.kept[None, :]).ravel()
+    for chunk in _choices(*groups[-1], rows=max(1, CHUNK // rest_sums.size)):
+        yield _Relabellings(
+            (chunk.sums[:, None] + rest_sums[None, :]).ravel(),
+            (chunk.kept[:, None] + rest_kept[None, :]).ravel(),
+        )
 
 
 def _count(treated: np.ndarray, strata: np.ndarray) -> int:
@@ -137,38 +167,43 @@ def permutation_test(
     if count > MAX_RELABELLINGS:
         raise ValueError(f"{count} relabellings is more than the {MAX_RELABELLINGS} enumerated")
     values = np.concatenate([t, c])
-    r = _relabellings(values, is_treated, strata)
     observed = float(t.sum())
-    # Shifting the treated runs down by d takes kept * d from relabelling r's sum and
-    # T * d from the observed sum: r reaches the observed statistic at shift d when
-    # sums - kept * d >= observed - T * d.
     scale = max(1.0, float(np.abs(values).sum()))
-    reached = r.sums - r.kept * margin >= observed - t.size * margin - TIE_TOLERANCE * scale
+    alpha = round(1.0 - level, 12)  # 1 - 0.9 is 0.09999999999999998 in floats
+    need = math.floor(alpha * count + 1e-9)  # K: relabellings past the observed one
+    reached_count, smallest = 0, np.empty(0)
+    for r in _relabellings(values, is_treated, strata):
+        # Shifting the treated runs down by d takes kept * d from relabelling r's sum and
+        # T * d from the observed sum: r reaches the observed statistic at shift d when
+        # sums - kept * d >= observed - T * d.
+        reached = r.sums - r.kept * margin >= observed - t.size * margin - TIE_TOLERANCE * scale
+        reached_count += int(np.count_nonzero(reached))
+        if need > 0:
+            smallest = _smallest(np.concatenate([smallest, _shifts(r, observed, t.size)]), need)
+    # The K-th smallest shift; -inf where even the observed labels alone have p > alpha.
     return Comparison(
         difference=float(t.mean() - c.mean()),
-        p_value=float(np.mean(reached)),
+        p_value=reached_count / count,
         smallest_p=1.0 / count,
         num_relabellings=count,
-        lower_bound=_lower_bound(r, observed, t.size, level),
+        lower_bound=float(smallest.max()) if need > 0 else float("-inf"),
     )
 
 
-def _lower_bound(r: _Relabellings, observed: float, num_treated: int, level: float) -> float:
-    """The smallest shift d the test does not reject at 1 - ``level``: the test inverted.
-
-    A relabelling that keeps j < T of the treated runs reaches the observed statistic for
-    every shift d >= d_r = (observed - sums) / (T - j) and never below it (its margin
-    over the observed sum grows by (T - j) per unit of shift); the observed labels reach
-    it at every shift. So p(d) = (1 + #{r : d_r <= d}) / R, a step function of d that
-    rises at the sorted d_r, and p(d) > alpha from the K-th smallest d_r on, K = floor(alpha R).
-    """
-    alpha = round(1.0 - level, 12)  # 1 - 0.9 is 0.09999999999999998 in floats
-    need = math.floor(alpha * len(r.sums) + 1e-9)  # K: relabellings past the observed one
-    if need == 0:
-        return float("-inf")  # even the observed labels alone have p > alpha
+def _shifts(r: _Relabellings, observed: float, num_treated: int) -> np.ndarray:
+    """The shift d_r from which each relabelling that keeps j < T of the treated runs reaches
+    the observed statistic, d_r = (observed - sums) / (T - j), and never below it (its margin
+    over the observed sum grows by T - j per unit of shift). The observed labels reach it at
+    every shift. So the test of shift d has p(d) = (1 + #{r : d_r <= d}) / R, a step function
+    that rises at the sorted d_r, and p(d) > alpha from the K-th smallest d_r on, K =
+    floor(alpha R): the lower bound, the smallest shift the test does not reject."""
     others = r.kept < num_treated
-    thresholds = np.sort((observed - r.sums[others]) / (num_treated - r.kept[others]))
-    return float(thresholds[need - 1])
+    return (observed - r.sums[others]) / (num_treated - r.kept[others])
+
+
+def _smallest(values: np.ndarray, k: int) -> np.ndarray:
+    """The ``k`` smallest of ``values`` (all of them if fewer), in no order."""
+    return np.partition(values, k - 1)[:k] if values.size > k else values
 
 
 def runs_needed(gain: float, sd: float, alpha: float = 0.05, power: float = 0.8) -> int:
