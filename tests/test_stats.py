@@ -150,13 +150,19 @@ def test_relabellings_streamed_in_chunks_give_the_whole_enumerations_answer(monk
             [0, 0, 1, 1, 1, 2, 2],
         )
     )
+    # 3^4 = 81 relabellings across four seeds: a bound of K = 4 shifts, the rest of the
+    # strata (27) more than a chunk of 1, 3 or 17, so it is decoded a block at a time.
+    designs.append(
+        ([21.0, 26.0, 31.0, 36.0], [20.0, 19.0, 25.0, 24.0, 30.0, 29.0, 35.0, 34.0])
+        + ([0, 1, 2, 3], [0, 0, 1, 1, 2, 2, 3, 3])
+    )
     for treated, control, t_strata, c_strata in designs:
         whole = permutation_test(treated, control, t_strata, c_strata, margin=0.5)
         monkeypatch.setattr(stats, "CHUNK", chunk)
         chunked = permutation_test(treated, control, t_strata, c_strata, margin=0.5)
         monkeypatch.undo()
         assert chunked.p_value == pytest.approx(whole.p_value, abs=1e-12)
-        assert chunked.lower_bound == whole.lower_bound
+        assert chunked.lower_bound == pytest.approx(whole.lower_bound, abs=1e-12)
         assert chunked.num_relabellings == whole.num_relabellings
 
 

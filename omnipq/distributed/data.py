@@ -303,9 +303,12 @@ def rank_visits_through(index: int, slots: RankSlots) -> int:
 # it holds 1 / (1 - share) times the epochs the run consumes, plus one. A rank reads past its
 # bad visits within its own slots, and the ranks meet the bad files unevenly; sized for a
 # third, a pool with up to a quarter of its files bad leaves every rank's slots a whole run of
-# good visits with a wide margin (tests/test_ray_data.py counts it), so no rank starts its
-# pass over and a restore keeps the data position (:meth:`CyclingShard.skipped`). A worse pool
-# is a broken one, not a few corrupt scans: it still trains, but a restore leaves the path.
+# good visits, by a margin that grows with the run (tests/test_ray_data.py counts it for four
+# layouts), so no rank starts its pass over and a restore keeps the data position
+# (:meth:`CyclingShard.skipped`). It is a margin, not a guarantee: a rank with one slot a
+# step over a pool of a few files, for a few steps, can meet more than its share and run
+# short. A worse pool is a broken one, not a few corrupt scans: it still trains, but a
+# restore leaves the path.
 BAD_FILE_ALLOWANCE = 1 / 3
 
 
@@ -331,7 +334,8 @@ def passes_for_run(
 
     Extra epochs leave the run's path as it is, since the order is the same prefix whatever
     the number of epochs (:func:`epoch_order`), and cost only their entries in each rank's
-    list of visits: a streamed pass prepares only the visits read and a few blocks ahead.
+    list of visits: a streamed pass prepares only the visits read and a few blocks ahead (a
+    materialised one, ``run_training(materialize=True)``, prepares them all).
     """
     if not 0 <= bad_allowance < 1:
         raise ValueError(f"bad_allowance must lie in [0, 1), got {bad_allowance}")

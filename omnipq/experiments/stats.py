@@ -31,8 +31,9 @@ import numpy as np
 # statistic counts as reaching it (ties count towards the p-value, the conservative side).
 TIE_TOLERANCE = 1e-9
 # Relabellings enumerated at most; a design with more is an error, not a silent sample.
-# They are streamed in chunks of about CHUNK, so memory stays bounded whatever their number
-# and the cap bounds only the time.
+# They are streamed in blocks of about CHUNK; what is held beside a block is each stratum's
+# choices (the largest one's a chunk at a time) and, for the bound, the K = (1 - level) R
+# smallest shifts (80 MB at the cap and level 0.95), so the cap bounds mostly the time.
 MAX_RELABELLINGS = 200_000_000
 CHUNK = 1 << 20
 
@@ -71,10 +72,11 @@ class _Relabellings(NamedTuple):
 
 
 def _choices(
-    members: np.ndarray, was_treated: np.ndarray, k: int, rows: int = CHUNK
+    members: np.ndarray, was_treated: np.ndarray, k: int, rows: int | None = None
 ) -> Iterator[_Relabellings]:
     """The C(n, k) choices of k of a stratum's n runs (members: (n,) values; was_treated:
-    (n,) 0/1), in chunks of at most ``rows``."""
+    (n,) 0/1), in chunks of at most ``rows`` (default :data:`CHUNK`)."""
+    rows = rows or CHUNK
     picks = itertools.combinations(range(len(members)), k)
     while True:
         flat = np.fromiter(
@@ -86,14 +88,25 @@ def _choices(
         yield _Relabellings(members[index].sum(axis=1), was_treated[index].sum(axis=1))
 
 
+def _whole(members: np.ndarray, was_treated: np.ndarray, k: int) -> _Relabellings:
+    """All C(n, k) choices of one stratum at once."""
+    chunks = list(_choices(members, was_treated, k))
+    return _Relabellings(
+        np.concatenate([c.sums for c in chunks]), np.concatenate([c.kept for c in chunks])
+    )
+
+
 def _relabellings(
     values: np.ndarray, treated: np.ndarray, strata: np.ndarray
 ) -> Iterator[_Relabellings]:
     """values: (N,) scores; treated: (N,) bool; strata: (N,) labels. Within a stratum of n
     runs with k treated, each of the C(n, k) choices is a relabelling; strata combine as
-    their product, so sums and counts are outer sums of the per-stratum ones. All strata
-    but the one with the most choices are combined whole; that one is streamed in chunks,
-    each combined with the rest, so only a chunk times the rest is ever held."""
+    their product, so sums and counts are outer sums of the per-stratum ones.
+
+    Yields blocks of at most about :data:`CHUNK` relabellings: the stratum with the most
+    choices is streamed in chunks; every other is held whole (each has at most the square
+    root of the cap's choices), and their product, the rest, is decoded from its flat index
+    a block at a time, so neither is ever held in full."""
     groups = []
     for label in np.unique(strata):
         inside = strata == label
@@ -104,16 +117,32 @@ def _relabellings(
         yield _Relabellings(np.zeros(1), np.zeros(1, dtype=np.int64))
         return
     groups.sort(key=lambda g: math.comb(len(g[0]), g[2]))
-    rest_sums, rest_kept = np.zeros(1), np.zeros(1, dtype=np.int64)
-    for members, was_treated, k in groups[:-1]:
-        for chunk in _choices(members, was_treated, k):
-            rest_sums = (rest_sums[:, None] + chunk.sums[None, :]).ravel()
-            rest_kept = (rest_kept[:, None] + chunk.kept[None, :]).ravel()
-    for chunk in _choices(*groups[-1], rows=max(1, CHUNK // rest_sums.size)):
-        yield _Relabellings(
-            (chunk.sums[:, None] + rest_sums[None, :]).ravel(),
-            (chunk.kept[:, None] + rest_kept[None, :]).ravel(),
-        )
+    others = [_whole(*g) for g in groups[:-1]]
+    shape = tuple(len(o.sums) for o in others)
+    rest_count = math.prod(shape)
+
+    def rest(start: int, stop: int) -> _Relabellings:
+        """Relabellings start..stop-1 of the other strata's product (row-major)."""
+        sums, kept = np.zeros(stop - start), np.zeros(stop - start, dtype=np.int64)
+        if others:  # else the rest is the one empty choice
+            picks = np.unravel_index(np.arange(start, stop), shape)
+            for o, i in zip(others, picks, strict=True):
+                sums, kept = sums + o.sums[i], kept + o.kept[i]
+        return _Relabellings(sums, kept)
+
+    block = min(rest_count, CHUNK)
+    whole_rest = rest(0, rest_count) if rest_count <= CHUNK else None
+    for chunk in _choices(*groups[-1], rows=max(1, CHUNK // rest_count)):
+        for start in range(0, rest_count, block):
+            r = (
+                whole_rest
+                if whole_rest is not None
+                else rest(start, min(rest_count, start + block))
+            )
+            yield _Relabellings(
+                (chunk.sums[:, None] + r.sums[None, :]).ravel(),
+                (chunk.kept[:, None] + r.kept[None, :]).ravel(),
+            )
 
 
 def _count(treated: np.ndarray, strata: np.ndarray) -> int:
