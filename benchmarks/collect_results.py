@@ -132,6 +132,7 @@ SECTIONS = [
     ("ray_split", "Ray Data: direct read, in visit order, through streaming_split (diagnostic)"),
     ("ray_schedule", "GMF delivery schedule: what waiting for the refits costs"),
     ("data_start", "Ray Data: a rank's first batches, its datasets started together or not"),
+    ("order", "Ray Data: what a long run's seeded order costs a rank's dataset to build"),
     ("ray_notes", "Ray service: what changed"),
     ("synth", "Synthetic generator speed and statistics"),
     ("fps", "Farthest point sampling (preprocessing)"),

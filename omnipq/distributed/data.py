@@ -316,7 +316,9 @@ BAD_FILE_ALLOWANCE = 1 / 3
 # ``scans_per_block`` visits), so its length is bounded: at most 64 epochs, or more for a small
 # pool, up to this many visits. A few labelled scans trained for thousands of steps (the
 # semi-supervised case: 16 scans, 2000 steps of 8 take 1000 epochs) fit whole, so their run
-# keeps its data position to the end; a run that needs more starts its order over.
+# keeps its data position to the end; a run that needs more starts its order over. The
+# driver builds each rank's dataset at every start of the worker group: 6 s for that case's
+# 3,000 blocks a rank, 16 s for 12,000, on a 2-core machine (benchmarks/results/order.md).
 MAX_ORDER_VISITS = 100_000
 
 
