@@ -19,10 +19,8 @@ rotating each trial; the table gives medians and each way's paired ratio to no c
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -30,6 +28,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+from harness import provenance, publish
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "data_start.md"
@@ -105,8 +105,6 @@ def main() -> int:
         print(json.dumps(seconds_to_batches(paths, args.num_points, max_tasks, at_once)))
         sys.stdout.flush()
         os._exit(0)  # the pipelines' threads would hold a normal exit
-    import ray
-    import torch
 
     from omnipq.config import load_job
     from omnipq.data.store import list_scan_paths
@@ -139,10 +137,7 @@ def main() -> int:
         return f"{statistics.median(values):.1f} ({each}; {statistics.median(ratios):.2f})"
 
     lines = [
-        f"command: `{' '.join([Path(sys.executable).name, *sys.argv])}`  ",
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}  ",
-        f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, torch {torch.__version__}, ray {ray.__version__}  ",
+        *provenance(),
         f"{len(paths)} synthetic scans (jobs/smoke.toml), {config.model.num_points} points a "
         "view, 4 scans a block, 0.25 CPU a data task, a fresh 2-CPU Ray each trial, read "
         "in the driver",
@@ -153,10 +148,7 @@ def main() -> int:
         "|---|---|---|",
         *[f"| {label} | {cell(i, 0)} | {cell(i, 1)} |" for i, (label, _, _) in enumerate(WAYS)],
     ]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
+    publish("\n".join(lines), args.out)
     return 0
 
 

@@ -9,15 +9,12 @@ numpy element-wise ops and open3d's FPS are single-threaded; torch threads set t
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from harness import provenance, publish
 
 from omnipq.data.preprocess import farthest_point_indices, fps_start_index
 
@@ -70,21 +67,15 @@ def main() -> None:
         t_np, ref = timed(lambda k=k, s=start: numpy_fps(points, k, s), 1)
         same = np.array_equal(np.sort(got), np.sort(ref))
         rows.append((k, t_o3d, t_np, t_np / t_o3d, same))
-    command = " ".join([".venv/bin/python", "benchmarks/bench_fps.py", *sys.argv[1:]])
     lines = [
-        f"command: `{command}`",
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"machine: {platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__}",
+        *provenance(),
         f"input: {source}; best of 3 (1 for k=40,000); numpy single-threaded",
         "",
         "| k | open3d FPS (s) | numpy float64 FPS (s) | speed-up | same index set |",
         "|---|---|---|---|---|",
         *(f"| {k} | {a:.3f} | {b:.3f} | {r:.1f}x | {s} |" for k, a, b, r, s in rows),
     ]
-    text = "\n".join(lines)
-    print(text)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(text + "\n")
+    publish("\n".join(lines), RESULTS)
 
 
 if __name__ == "__main__":

@@ -26,9 +26,6 @@ same run beside other work, where the load shifts the threads' timing).
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -36,7 +33,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_model import preset, room_batch, timed  # noqa: E402
+from bench_model import preset, room_batch  # noqa: E402
+from harness import best_time, provenance, publish  # noqa: E402
 
 import omnipq.model.pointnet2 as pointnet2  # noqa: E402
 import omnipq.model.pq_transformer as pq_transformer  # noqa: E402
@@ -87,7 +85,7 @@ def bench_op(name: str, gather: Callable, repeats: int) -> dict:
     row = dict(shape=f"{n} x {c} -> {s} x {k}")
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        row[f"ms_{threads}"] = 1e3 * timed(step, repeats)
+        row[f"ms_{threads}"] = 1e3 * best_time(step, repeats)
         row[f"differ_{threads}"] = differing([step() for _ in range(repeats + 1)])
     return row
 
@@ -110,7 +108,7 @@ def bench_model_grads(gather: Callable, threads: int, repeats: int) -> dict:
             layout_loss(model(points, plan), walls, mask, labelled, LossConfig()).total.backward()
             return torch.cat([p.grad.reshape(-1) for p in model.parameters()])
 
-        seconds = timed(step, repeats)
+        seconds = best_time(step, repeats)
         grads = [step() for _ in range(repeats + 1)]
         return dict(s_step=seconds, differ=differing(grads), grad=grads[0])
     finally:
@@ -126,12 +124,7 @@ def main() -> int:
     lines = [
         "## Row gathers: index_select against advanced indexing",
         "",
-        f"command: `.venv/bin/python benchmarks/bench_gather.py{' '.join([''] + sys.argv[1:])}`",
-        "",
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        "",
-        f"machine: {platform.platform()}, {os.cpu_count()} CPUs (load average "
-        f"{os.getloadavg()[0]:.1f}), torch {torch.__version__}",
+        *provenance(),
         "",
         f"1. The gather alone on one scan, forward + backward (best of {repeats}; 'differ': "
         f"repeats of {repeats} that differ in any bit from the first):",
@@ -173,9 +166,7 @@ def main() -> int:
         "",
         f"On one thread (as the grids train) the two gathers' gradients are the same bits: {same}.",
     ]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    args.out.write_text(text)
+    publish("\n".join(lines), args.out)
     return 0
 
 

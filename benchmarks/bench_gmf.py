@@ -12,15 +12,11 @@ wall, a floor, box clutter) and randomly perturbed teacher quads, 10,000 candida
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from harness import best_time, provenance, publish
 from scipy import optimize, special
 
 from omnipq.config import SemiConfig
@@ -138,15 +134,6 @@ def fit_gamma_mixture_scipy(values: np.ndarray, max_iter=MAX_ITER, tol=TOL):
 # ----------------------------------------------------------------------- harness
 
 
-def _best_time(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="M = 1, 8 only; one repeat")
@@ -162,18 +149,20 @@ def main() -> None:
     rows = []
     for m in sizes:
         batch = values[:m]
-        torch_seconds = _best_time(
-            lambda b=batch: fit_gamma_mixture(b, None, MAX_ITER, TOL), repeats
+        torch_seconds = best_time(
+            lambda b=batch: fit_gamma_mixture(b, None, MAX_ITER, TOL), repeats, warmup=False
         )
         fit = fit_gamma_mixture(batch, None, MAX_ITER, TOL)
         reference = [fit_gamma_mixture_scipy(row) for row in batch.numpy()]
-        scipy_seconds = _best_time(
-            lambda b=batch: [fit_gamma_mixture_scipy(row) for row in b.numpy()], repeats
+        scipy_seconds = best_time(
+            lambda b=batch: [fit_gamma_mixture_scipy(row) for row in b.numpy()],
+            repeats,
+            warmup=False,
         )
         ours = torch.cat([fit.shape, fit.rate, fit.weight], 1).numpy()
         theirs = np.stack([np.concatenate(r) for r in reference])
         rel = np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-12)
-        refine_seconds = _best_time(
+        refine_seconds = best_time(
             lambda m=m: refine_quads(
                 points[:m].float(),
                 normals[:m].float(),
@@ -183,6 +172,7 @@ def main() -> None:
                 torch.Generator().manual_seed(0),
             ),
             repeats,
+            warmup=False,
         )
         rows.append(
             (
@@ -197,15 +187,11 @@ def main() -> None:
             )
         )
 
-    command = "benchmarks/bench_gmf.py" + (" --quick" if args.quick else "")
     header = [
         "# GMF mixture fit: batched torch EM vs per-quad scipy EM (brentq M-step)",
         "",
-        f"- command: `.venv/bin/python {command}`",
-        f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, python {sys.version.split()[0]}, torch {torch.__version__}, "
-        f"load average at start {os.getloadavg()[0]:.1f}",
+        *provenance(),
+        "",
         "- torch.set_num_threads(1); numpy/scipy single-threaded loop; "
         f"{NUM_CANDIDATES} candidate values per quad, max_iter {MAX_ITER}, tol {TOL} per value; "
         f"every time = best of {repeats}",
@@ -219,12 +205,7 @@ def main() -> None:
         f"| {m} | {f:.1f} | {t:.1f} | {s:.1f} | {r:.1f}x | {d:.1e} | {it:.1f} | {c}/{m} |"
         for m, f, t, s, r, d, it, c in rows
     ]
-    text = "\n".join(header + table) + "\n"
-    print(text)
-    out = Path(__file__).resolve().parent / "results" / "gmf.md"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-    print(f"wrote {out}")
+    publish("\n".join(header + table), Path(__file__).resolve().parent / "results" / "gmf.md")
 
 
 if __name__ == "__main__":

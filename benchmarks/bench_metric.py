@@ -14,17 +14,15 @@ Single-threaded numpy (``torch.set_num_threads(1)``; torch is imported only for 
 from __future__ import annotations
 
 import argparse
-import datetime
 import io
 import os
-import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from harness import provenance, publish
 
 from omnipq.config import EvalConfig
 from omnipq.data.scan import Scan
@@ -146,18 +144,11 @@ def main() -> int:
     header = [
         "## Layout metric and scan store",
         "",
-        f"command: `.venv/bin/python benchmarks/bench_metric.py{' --quick' if args.quick else ''}`",
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, python {sys.version.split()[0]}, torch {torch.__version__}, "
-        f"numpy {np.__version__}, 1 thread",
+        *provenance("1 torch thread"),
         "",
     ]
     lines = header + bench_metric(num_scenes, 256) + [""] + bench_store(num_scans)
-    text = "\n".join(lines) + "\n"
-    print(text)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(text)
+    publish("\n".join(lines), RESULTS)
     return 0
 
 

@@ -10,17 +10,14 @@ and written to ``benchmarks/results/model.md``.
 from __future__ import annotations
 
 import argparse
-import datetime
 import multiprocessing as mp
-import os
-import platform
 import resource
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from harness import best_time, provenance, publish
 from torch.utils.flop_counter import FlopCounterMode
 
 from omnipq.config import LossConfig, ModelConfig, model_preset
@@ -60,20 +57,9 @@ def room_batch(batch: int, num_points: int) -> tuple[torch.Tensor, torch.Tensor,
     return points, walls, torch.ones(walls.shape[:2], dtype=torch.bool)
 
 
-def timed(fn, repeats: int) -> float:
-    """Best wall time in seconds over ``repeats`` calls (after one warm-up)."""
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
 def matmul_gflops(repeats: int) -> float:
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    return 2 * 2048**3 / timed(lambda: a @ b, repeats) / 1e9
+    return 2 * 2048**3 / best_time(lambda: a @ b, repeats) / 1e9
 
 
 def preset(name: str) -> ModelConfig:
@@ -86,9 +72,9 @@ def bench_inference(name: str, batch: int, repeats: int) -> dict:
     model = build_model(config).eval()
     points, _, _ = room_batch(batch, config.num_points)
     with torch.no_grad():
-        total = timed(lambda: model(points), repeats)
+        total = best_time(lambda: model(points), repeats)
         plan = model.plan_sampling(points)
-        network = timed(lambda: model(points, plan), repeats)
+        network = best_time(lambda: model(points, plan), repeats)
         with FlopCounterMode(display=False) as counter:
             model(points, plan)
     flops = counter.get_total_flops()
@@ -173,19 +159,19 @@ def bench_fps(num_points: int, num_samples: int, repeats: int) -> dict:
     xyz64 = xyz.double().numpy()
     return dict(
         case=f"{num_points} -> {num_samples}",
-        torch=1e3 * timed(lambda: farthest_point_sample(xyz[None], num_samples), repeats),
+        torch=1e3 * best_time(lambda: farthest_point_sample(xyz[None], num_samples), repeats),
         torch_b4=1e3
-        * timed(lambda: farthest_point_sample(xyz.expand(4, -1, -1), num_samples), 1)
+        * best_time(lambda: farthest_point_sample(xyz.expand(4, -1, -1), num_samples), 1)
         / 4,
-        open3d=1e3 * timed(lambda: cloud.farthest_point_down_sample(num_samples), repeats),
-        numpy=1e3 * timed(lambda: numpy_fps(xyz64, num_samples), 1),
+        open3d=1e3 * best_time(lambda: cloud.farthest_point_down_sample(num_samples), repeats),
+        numpy=1e3 * best_time(lambda: numpy_fps(xyz64, num_samples), 1),
     )
 
 
 def bench_ball_query(batch: int, num_points: int, num_centers: int, radius: float, k: int) -> dict:
     points, _, _ = room_batch(batch, num_points)
     centers = gather_points(points, farthest_point_sample(points, num_centers))
-    seconds = timed(lambda: ball_query(points, centers, radius, k), 1)
+    seconds = best_time(lambda: ball_query(points, centers, radius, k), 1)
     return dict(
         case=f"B={batch}, {num_centers} x {num_points}, r={radius}, k={k}", ms=1e3 * seconds
     )
@@ -200,11 +186,7 @@ def main() -> None:
     repeats = 1 if args.quick else 3
 
     lines = [
-        f"command: `.venv/bin/python benchmarks/bench_model.py {' '.join(sys.argv[1:])}`",
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, torch {torch.__version__}, torch threads {args.threads}, "
-        f"load average {os.getloadavg()[0]:.1f} (shared machine: absolute times are noisy)",
+        *provenance(f"torch threads {args.threads} (shared machine: absolute times are noisy)"),
         "",
     ]
     gflops = matmul_gflops(repeats)
@@ -262,11 +244,8 @@ def main() -> None:
         )
         print(lines[-1], flush=True)
 
-    table = "\n".join(lines) + "\n"
-    print("\n" + table)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(table)
-    print(f"wrote {RESULTS}")
+    print()
+    publish("\n".join(lines), RESULTS)
 
 
 if __name__ == "__main__":

@@ -15,13 +15,12 @@ size of its list. ``MAX_ORDER_VISITS`` bounds the list at 100,000 visits of the 
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
-import platform
 import statistics
-import sys
 import time
 from pathlib import Path
+
+from harness import provenance, publish
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "order.md"
@@ -37,7 +36,6 @@ def main() -> int:
     args = parser.parse_args()
     os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
     import ray
-    import torch
 
     from omnipq.config import RayConfig
     from omnipq.distributed.data import RankSlots, passes_for_run, scan_dataset
@@ -71,10 +69,7 @@ def main() -> int:
         )
         print(rows[-1], flush=True)
     lines = [
-        f"command: `{' '.join([Path(sys.executable).name, *sys.argv])}`  ",
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}  ",
-        f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, torch {torch.__version__}, ray {ray.__version__}  ",
+        *provenance(),
         f"{POOL} labelled scans, {WORLD} ranks of batch {PER_RANK}, "
         f"{ray_config.scans_per_block} visits a block, a local 2-CPU Ray",
         "",
@@ -84,10 +79,7 @@ def main() -> int:
         "|---|---|---|---|---|",
         *rows,
     ]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
+    publish("\n".join(lines), args.out)
     return 0
 
 

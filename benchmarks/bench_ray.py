@@ -18,10 +18,7 @@
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
-import platform
-import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -29,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from harness import provenance, publish
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "ray.md"
@@ -422,20 +420,14 @@ def main() -> int:
         rows += bench_schedule(config, repeats)
     ray.shutdown()
     lines = [
-        f"command: `{' '.join([Path(sys.executable).name, *sys.argv])}`  ",
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}  ",
-        f"machine: {platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
-        f"ray {ray.__version__}, torch threads 1  ",
+        *provenance("1 torch thread"),
         "",
         "| what | rate (scans or steps or refits / s) | ratio (to the first row of its group; "
         "the last two train rows: to the loaded 1-worker row) |",
         "|---|---|---|",
         *[f"| {name} | {rate:.3f} | {ratio:.2f} |" for name, rate, ratio in rows],
     ]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(text)
+    publish("\n".join(lines), Path(args.out))
     return 0
 
 

@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import os
-import platform
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-from bench_model import timed
+from harness import best_time, provenance, publish
 
 from omnipq.config import load_config
 from omnipq.data.synth import generate_room
@@ -88,13 +86,13 @@ def main() -> None:
             together = refine_requests(requests, config, torch.Generator().manual_seed(1))
             if not same_refits(alone, together):
                 sys.exit(f"{count} requests, {candidates} candidates: the two paths differ")
-            loop = timed(
+            loop = best_time(
                 lambda rs=requests, c=config: [
                     refine_request(r, c, torch.Generator().manual_seed(1)) for r in rs
                 ],
                 repeats,
             )
-            batch = timed(
+            batch = best_time(
                 lambda rs=requests, c=config: refine_requests(
                     rs, c, torch.Generator().manual_seed(1)
                 ),
@@ -103,14 +101,11 @@ def main() -> None:
             valid = sum(r.quad is not None for r in together)
             rows.append((candidates, count, loop, batch, valid))
             print(rows[-1], flush=True)
-    command = ".venv/bin/python benchmarks/bench_refits.py" + (" --quick" if args.quick else "")
     lines = [
         "# One training step's GMF refits: one by one vs one batched fit",
         "",
-        f"- command: `{command}`",
-        f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, torch {torch.__version__}, load average at start {load:.1f}",
+        *provenance(f"load at start {load:.1f}"),
+        "",
         f"- torch.set_num_threads(1); {num_points} points per request (model.num_points of "
         f"jobs/experiment.toml), synthetic scannet-like rooms, wall quads moved by 5 cm, that "
         f"job's GMF settings (gmf_min_points {job.semi.gmf_min_points}); every time = best of "
@@ -124,8 +119,7 @@ def main() -> None:
             f"| {candidates} | {count} | {1000 * loop:.0f} | {1000 * batch:.0f} | "
             f"{loop / batch:.2f}x | {valid}/{count} |"
         )
-    args.out.write_text("\n".join(lines) + "\n")
-    print(f"wrote {args.out}")
+    publish("\n".join(lines), args.out)
 
 
 if __name__ == "__main__":

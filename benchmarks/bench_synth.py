@@ -9,10 +9,7 @@ Single process, numpy only (no torch). Writes ``benchmarks/results/synth.md``.
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
-import platform
-import sys
 import time
 from pathlib import Path
 
@@ -21,6 +18,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from harness import provenance, publish
 
 from omnipq.data.synth import DOMAINS, generate_room_with_plan, scan_id_for, scan_rng  # noqa: E402
 from omnipq.viz import distance_to_quads  # noqa: E402
@@ -101,7 +99,6 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="5 scans per domain instead of 40")
     args = parser.parse_args()
     num = 5 if args.quick else 40
-    command = ".venv/bin/python benchmarks/bench_synth.py" + (" --quick" if args.quick else "")
     rows = [bench_domain(d, num) for d in DOMAINS]
     real = real_row()
     if real:
@@ -111,27 +108,17 @@ def main() -> None:
         ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         + ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
     )
-    try:
-        load = f"load average {os.getloadavg()[0]:.1f}"
-    except OSError:
-        load = ""
     header = (
-        f"command: `{command}`\n\n"
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}\n\n"
-        f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs ({load}), Python {sys.version.split()[0]}, numpy {np.__version__} "
-        "(single process, numpy only; torch not used)\n\n"
+        "\n".join(provenance("a single process, numpy only")) + "\n\n"
         "'% near a GT wall': points within 5 cm of a GT wall rectangle; '% floor' / '% ceiling': "
         "points within 5 cm of those heights; 'wall cells covered': mean fraction of 0.25 m "
         "wall cells with a point within 5 cm. CPU time (process_time) is the robust speed "
         "figure on a shared machine; wall time includes waiting for the CPU. The real row "
         "uses ScanNet's semantic labels (wall=1, floor=2, ceiling=22).\n"
     )
-    out = ROOT / "benchmarks" / "results" / "synth.md"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(f"## Synthetic generator\n\n{header}\n{table}\n")
-    print(header)
-    print(table)
+    publish(
+        f"## Synthetic generator\n\n{header}\n{table}", ROOT / "benchmarks" / "results" / "synth.md"
+    )
 
 
 if __name__ == "__main__":

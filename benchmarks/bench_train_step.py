@@ -7,16 +7,13 @@ Run: ``.venv/bin/python benchmarks/bench_train_step.py [--quick]``. One torch th
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
+from harness import provenance, publish
 
 from omnipq.config import JobConfig, ModelConfig, SemiConfig, TrainConfig
 from omnipq.data.synth import generate_room
@@ -111,10 +108,7 @@ def main() -> None:
     rows = [measure(m, scans, num_points, batch_size, num_steps) for m in METHODS]
     base = rows[0]["step_s"]
     header = [
-        f"command: `{' '.join([os.path.basename(sys.executable)] + sys.argv)}`",
-        f"date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"machine: {platform.platform()}, {os.cpu_count()} cpus, torch {torch.__version__}, "
-        "1 torch thread",
+        *provenance("1 torch thread"),
         f"model: small preset, {num_points} points, batch {batch_size} labelled "
         f"(+{batch_size} unlabelled for the semi methods), median of {num_steps} steps "
         "after one warm-up",
@@ -127,11 +121,7 @@ def main() -> None:
         f"{r['scans_per_s']:.2f} | {r['step_s'] / base:.2f}x |"
         for r in rows
     ]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    out = Path(__file__).resolve().parent / "results" / "train_step.md"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
+    publish("\n".join(lines), Path(__file__).resolve().parent / "results" / "train_step.md")
 
 
 if __name__ == "__main__":

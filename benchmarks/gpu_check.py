@@ -33,9 +33,7 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import socket
-import sys
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -44,6 +42,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from bench_train_step import METHODS, measure, step_config, step_stream
+from harness import command, machine
 from torch.nn.parallel import DistributedDataParallel
 
 from omnipq.config import JobConfig, model_preset
@@ -279,9 +278,9 @@ def main(argv: list[str] | None = None) -> dict:
     scans = rooms(4, num_points)
     report = {
         "environment": {
-            "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
+            "command": command(),
             "date": datetime.datetime.now().isoformat(timespec="seconds"),
-            "machine": f"{platform.platform()}, {os.cpu_count()} cpus",
+            "machine": machine(),
             "torch": torch.__version__,
             "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
         },
