@@ -1,6 +1,6 @@
 """The CUDA path of the shared ``train_step``: parity with the CPU, speed, and DDP over nccl.
 
-Run on a machine with a GPU: ``python benchmarks/gpu_check.py`` (torch and numpy suffice:
+Run on a machine with a GPU: ``python benchmarks/gpu_check.py`` (torch, numpy and fsspec suffice:
 the scans are synthetic rooms already at the model's size, so no open3d is needed; Ray is
 not used, see below). ``--device cpu`` runs the same checks on the CPU; a test does that
 so the script cannot rot while no GPU is at hand.

@@ -1,7 +1,7 @@
 # KubeRay RayJob: runs the smoke job on a fresh cluster and tears it down.
 #   kubectl apply -f cluster/rayjob.yaml && kubectl logs -f job/omnipq-smoke
 # The smoke job generates its synthetic data on the head, so it runs on the head alone
-# (2 CPUs: 2 workers x 0.5 + a GMF actor + data tasks). A job with worker pods needs its
+# (2 CPUs: 2 workers x 0.5 + a GMF actor of 0.25 per worker + data tasks). A job with worker pods needs its
 # pools and checkpoints on shared storage: add to the entrypoint
 #   --set 'data.train="s3://bucket/scannet/train"' --set 'ray.storage_path="s3://bucket/runs"'
 # and the autoscaler starts CPU / GPU worker pods for it.

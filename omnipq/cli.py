@@ -17,9 +17,10 @@ few labelled scans and many unlabelled ones (Quad Mean Teacher + Gamma Mixture
 Filtering on a PQ-Transformer).
 
 typical use:
-  omnipq data synth --domain scannet --num-scans 200 --seed 0 --out data/synth-scannet/train
+  omnipq data synth --domain scannet --num-scans 160 --seed 0 --out data/demo/train
+  omnipq data synth --domain scannet --num-scans 40 --seed 1 --out data/demo/val
   omnipq train --config jobs/demo.toml
-  omnipq eval --checkpoint runs/demo/checkpoint.pt --data data/synth-scannet/val
+  omnipq eval --checkpoint runs/demo/checkpoint.pt --data data/demo/val
   omnipq predict --checkpoint runs/demo/checkpoint.pt --input scans/ --output pred.json
   python -m omnipq.job --config jobs/smoke.toml      # the Ray service
 """

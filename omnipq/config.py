@@ -235,7 +235,8 @@ class SemiConfig:
     # code fits 10,000 points of its 40,000-point views (how it picks them is not recorded);
     # fitting the nearest ones is omnipq's choice (semi.gmf._nearest_candidates says why), so
     # this count is a setting the paper does not have. Keep it well below model.num_points:
-    # the finished small-preset grids fitted a quarter of the view (1024 of 4096).
+    # the small-preset grids up to omni_1000_eq10 fitted the whole view (4096 of 4096), the
+    # later ones (from the *_cand1024 grids on) a quarter of it (1024).
     gmf_num_candidates: int = 10000
     gmf_min_points: int = 300
     gmf_num_size_samples: int = 16  # K_s
