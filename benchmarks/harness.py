@@ -18,10 +18,11 @@ import datetime
 import os
 import platform
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+from omnipq.atomic import write_text_atomically
 
 # The libraries whose version a result names, when the script has imported them.
 LIBRARIES = ("numpy", "torch", "ray", "open3d", "scipy")
@@ -108,9 +109,5 @@ def publish(text: str, out: Path) -> None:
     """Print ``text`` and write it to ``out`` atomically (a crash leaves the old result whole)."""
     text = text if text.endswith("\n") else text + "\n"
     print(text, end="")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
-        f.write(text)
-    os.replace(f.name, out)
+    write_text_atomically(out, text)
     print(f"wrote {out}")

@@ -29,7 +29,7 @@ from omnipq.training.data import (
     split_labelled,
     validation_scans,
 )
-from omnipq.training.local import run_train, train_local
+from omnipq.training.local import train_local
 from omnipq.training.predict import evaluate_model, predict_scan, run_eval, run_predict
 from omnipq.viz import _predict_with_checkpoint
 
@@ -270,11 +270,15 @@ def test_the_resumed_log_keeps_whole_lines_only(tmp_path, caplog):
 
 
 @pytest.mark.slow
-def test_local_loop_overfits_two_rooms(dataset, tmp_path, capsys):
+def test_local_loop_trains_the_geometry_and_predicts_as_it_evaluates(dataset, tmp_path, capsys):
     config = job(dataset, tmp_path, "supervised", num_steps=60, checkpoint_every=0, eval_every=30)
     config = replace(
         config,
         optim=replace(config.optim, lr=5e-3, decoder_lr=5e-3, grad_clip=1.0),
+        # The CPU jobs' targets: every seed on a wall rectangle is a positive. Under the
+        # reference's centre rule the tiny model's proposals leave the walls' centres after
+        # its first step, so no proposal is positive and only the score term trains.
+        loss=replace(config.loss, assignment="surface", positive_radius=0.2, negative_radius=0.4),
         # Presampled below the rooms' 1024 points (and above the model's 512): predict and
         # eval must both see the view the training validated on.
         data=replace(
@@ -287,6 +291,14 @@ def test_local_loop_overfits_two_rooms(dataset, tmp_path, capsys):
     assert len(losses) == 60
     first, last = np.mean(losses[:5]), np.mean(losses[-5:])
     assert last < 0.6 * first, (first, last)
+    # The geometry trains, not only the score: every step has positive proposals (the
+    # centre, normal and size terms are never 0), and the size term falls on its own. In 60
+    # steps the centre and normal terms do not yet fall (1.6 and 0.95 at both ends).
+    train_lines = [x for x in lines if x["kind"] == "train"]
+    for term in ("center", "normal", "size"):
+        assert min(x[term] for x in train_lines) > 0, term
+    sizes = [x["size"] for x in train_lines]
+    assert np.mean(sizes[-5:]) < 0.6 * np.mean(sizes[:5]), (sizes[:5], sizes[-5:])
     assert any(x["kind"] == "eval" and x["step"] == 30 for x in lines)
     written = json.loads((config.run_dir / "metrics.json").read_text())
     for key in ("precision", "recall", "f1", "strict_f1"):
@@ -445,7 +457,6 @@ def test_run_eval_rejects_unreadable_data(dataset, tmp_path):
                 nms_iou=None,
             )
         )
-    assert callable(run_train)
 
 
 def test_refit_puts_shortened_predictions_back_on_their_walls():

@@ -35,9 +35,13 @@ def test_disk_cache_is_reused_and_equals_fresh_fps(tmp_path):
     indices = cache.indices(scan, 1)
     files = list(tmp_path.rglob("*.npy"))
     assert len(files) == 1
-    # a second cache (another run) reads the file instead of recomputing
+    # a second cache (another run) reads the file instead of recomputing: it returns what
+    # the file holds, even where FPS would have picked other points
+    stored = np.arange(256, dtype=indices.dtype)
+    assert not np.array_equal(np.sort(indices), stored)
+    np.save(files[0], stored)
     again = ViewCache(3, 256, 0, str(tmp_path)).indices(scan, 1)
-    np.testing.assert_array_equal(indices, again)
+    np.testing.assert_array_equal(again, stored)
     # the cached sample is a genuine FPS sample: same set as FPS from its seed
     seed = int(np.random.SeedSequence([__import__("zlib").crc32(b"b"), 1]).generate_state(1)[0])
     np.testing.assert_array_equal(
@@ -65,10 +69,26 @@ def test_student_and_teacher_views_differ_with_cache(tmp_path):
         assert not np.array_equal(
             inputs.student_view.points[b].numpy(), inputs.teacher_view.points[b].numpy()
         )
-    # a pure function of the step
-    np.testing.assert_array_equal(
-        stream.batch_at(3).student_view.points, stream.batch_at(3).student_view.points
+    # a pure function of the step: a fresh stream with an empty cache, asked for its steps in
+    # another order, gives step 3 the same inputs
+    fresh = StepInputStream(
+        labelled,
+        unlabelled,
+        num_points=256,
+        batch_size=2,
+        num_unlabelled=2,
+        with_teacher_view=True,
+        seed=0,
+        prefetch=False,
+        view_cache=ViewCache(4, 256, 0, str(tmp_path / "fresh")),
     )
+    for step in (5, 1, 0):
+        fresh.batch_at(step)
+    again = fresh.batch_at(3)
+    first = stream.batch_at(3)
+    assert again.student_view.scan_ids == first.student_view.scan_ids
+    np.testing.assert_array_equal(first.student_view.points, again.student_view.points)
+    np.testing.assert_array_equal(first.teacher_view.points, again.teacher_view.points)
 
 
 def test_labelled_student_samples_do_not_depend_on_the_teacher_view(tmp_path):
