@@ -196,7 +196,8 @@ def load_scannet_sample(vert_npy: str | Path) -> tuple[Scan, np.ndarray]:
 def _read_predictions(path: str, scan_id: str) -> np.ndarray:
     """The scan's walls from a predictions file as ``omnipq predict`` writes it
     (``{"scans": [{"scan_id", "walls"}]}``), or from bare JSON quads: a list of rows,
-    ``{"quads": rows}`` or ``{scan_id: rows}`` (one scan)."""
+    ``{"quads": rows}`` or ``{scan_id: rows}``. A file keyed by scan that lacks this scan is
+    refused: drawing another scan's walls over this one would look like a bad prediction."""
     with open(path) as f:
         data = json.load(f)
     if isinstance(data, dict) and "scans" in data:
@@ -206,9 +207,12 @@ def _read_predictions(path: str, scan_id: str) -> np.ndarray:
         if scan_id not in by_scan:
             raise SystemExit(f"{path}: no predictions for scan {scan_id!r}")
         return by_scan[scan_id]
-    if isinstance(data, dict):
-        data = data["quads"] if "quads" in data else next(iter(data.values()))
-    if isinstance(data, dict) and "quads" in data:
+    if isinstance(data, dict) and "quads" not in data:
+        if scan_id not in data:
+            known = ", ".join(repr(key) for key in list(data)[:3])
+            raise SystemExit(f"{path}: no predictions for scan {scan_id!r} (it has {known})")
+        data = data[scan_id]
+    if isinstance(data, dict):  # {"quads": rows}, or {scan_id: {"quads": rows}}
         data = data["quads"]
     return np.asarray(data, np.float64).reshape(-1, np.shape(data)[-1] if len(data) else 9)
 

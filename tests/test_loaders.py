@@ -400,7 +400,19 @@ def test_convert_arkit_and_pointcloud(shared_data, tmp_path):
     back = read_scan(str(out / "41069025.npz"))
     expected = walls_from_arkit_annotation(layouts / "annotations" / "000001.json", points[:, 2])
     np.testing.assert_allclose(back.walls, expected, atol=1e-6)
-    assert back.normals is not None and back.domain == "arkit"
+    assert back.domain == "arkit"
+    # The stored normals are unit vectors across the walls: the points within 2 cm of a wall's
+    # plane and inside its rectangle have normals along that wall's.
+    np.testing.assert_allclose(np.linalg.norm(back.normals, axis=1), 1.0, atol=1e-5)
+    aligned = []
+    for wall in back.walls:
+        centre, normal, width = wall[:3], wall[3:6], wall[6]
+        offset = back.points - centre
+        along = np.cross([0.0, 0.0, 1.0], normal)
+        near = (np.abs(offset @ normal) < 0.02) & (np.abs(offset @ along) < 0.4 * width)
+        aligned.append(np.abs(back.normals[near] @ normal) > 0.9)
+    aligned = np.concatenate(aligned)
+    assert len(aligned) > 100 and aligned.mean() > 0.85, (len(aligned), aligned.mean())
 
     out2 = tmp_path / "out2"
     np.save(src / "extra.npy", points)

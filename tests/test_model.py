@@ -182,8 +182,23 @@ def test_two_level_backbone_has_no_fp_layer():
 
 
 def test_count_parameters_and_model_info(capsys):
+    # The paper preset's decoder against the closed form of the reference's sizes: 6 layers
+    # of d_model 288 with FFN 2048, each a self- and a cross-attention (4 d^2 + 4 d each),
+    # the FFN, 3 layer norms and two xyz position MLPs (3 -> d -> d), one for the queries and
+    # one for the keys.
+    d, ffn = 288, 2048
+    attention = 4 * d * d + 4 * d
+    position = (3 * d + d) + (d * d + d)
+    layer = 2 * attention + (d * ffn + ffn + ffn * d + d) + 3 * 2 * d + 2 * position
+    paper = build_model(ModelConfig(**model_preset("paper")))
+    assert count_parameters(paper.decoder) == 6 * layer == 12_110_016
+    # Only trainable scalars count.
     model = build_model(tiny_config())
-    assert count_parameters(model) == sum(p.numel() for p in model.parameters())
+    total = sum(p.numel() for p in model.parameters())
+    assert count_parameters(model) == total
+    frozen = next(iter(model.heads.parameters()))
+    frozen.requires_grad_(False)
+    assert count_parameters(model) == total - frozen.numel()
     run_model_info(argparse.Namespace(preset=None))
     printed = capsys.readouterr().out
     for name in ("small", "paper"):

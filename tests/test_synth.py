@@ -315,7 +315,13 @@ def test_cli_handlers_synth_then_viz(tmp_path, capsys):
         checkpoint=None,
     )
     assert run_viz(args) == 0
-    assert mpimg.imread(tmp_path / "v.png").shape[0] > 300
+    drawn = mpimg.imread(tmp_path / "v.png")
+    assert drawn.shape[0] > 300
+    # The predictions are drawn: without them the picture is another one.
+    bare = argparse.Namespace(**{**vars(args), "predictions": None, "out": str(tmp_path / "b.png")})
+    assert run_viz(bare) == 0
+    plain = mpimg.imread(tmp_path / "b.png")
+    assert plain.shape == drawn.shape and not np.array_equal(plain, drawn)
     # The file `omnipq predict` writes renders too.
     from omnipq.evaluation.predictions import write_predictions
 
@@ -323,3 +329,30 @@ def test_cli_handlers_synth_then_viz(tmp_path, capsys):
     args.predictions, args.out = str(tmp_path / "predicted.json"), str(tmp_path / "w.png")
     assert run_viz(args) == 0
     assert mpimg.imread(tmp_path / "w.png").shape[0] > 300
+
+
+def test_predictions_are_read_for_their_scan_in_every_format(tmp_path):
+    import json
+
+    from omnipq.evaluation.predictions import write_predictions
+    from omnipq.viz import _read_predictions
+
+    rows = np.arange(18, dtype=np.float64).reshape(2, 9)
+    other = rows + 100
+    formats = {
+        "list": rows.tolist(),
+        "quads": {"quads": rows.tolist()},
+        "by_scan": {"room_b": other.tolist(), "room_a": rows.tolist()},
+        "by_scan_quads": {"room_a": {"quads": rows.tolist()}},
+    }
+    for name, data in formats.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(data))
+        np.testing.assert_array_equal(
+            _read_predictions(str(tmp_path / f"{name}.json"), "room_a"), rows
+        )
+    write_predictions(str(tmp_path / "predict.json"), {"room_b": other, "room_a": rows})
+    np.testing.assert_array_equal(_read_predictions(str(tmp_path / "predict.json"), "room_a"), rows)
+    # A file keyed by scan without this one is refused by name, in both keyed formats.
+    for name in ("by_scan", "predict"):
+        with pytest.raises(SystemExit, match=f"{name}.json: no predictions for scan 'room_c'"):
+            _read_predictions(str(tmp_path / f"{name}.json"), "room_c")
