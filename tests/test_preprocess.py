@@ -81,6 +81,20 @@ def test_fps_pads_by_repetition_when_too_few_points():
     assert len(farthest_point_indices(points, 50, seed=3)) == 50
 
 
+def test_fps_of_duplicated_points_still_gives_k_distinct_points():
+    # 800 positions written three times over (an exporter that repeats its vertices), and a
+    # scan of one position: open3d stops at the distinct positions, the view must not.
+    unique = np.random.default_rng(0).uniform(0, 5, size=(800, 3)).astype(np.float32)
+    tiled = np.tile(unique, (3, 1))
+    got = farthest_point_indices(tiled, 1024, seed=2)
+    assert got.shape == (1024,) and len(np.unique(got)) == 1024 and np.all(np.diff(got) > 0)
+    assert len(np.unique(tiled[got], axis=0)) == 800  # every distinct position is kept
+    np.testing.assert_array_equal(got, farthest_point_indices(tiled, 1024, seed=2))
+    assert farthest_point_indices(tiled, 500, seed=2).shape == (500,)  # below: plain FPS
+    one = np.zeros((5000, 3), np.float32)
+    assert len(np.unique(farthest_point_indices(one, 256, seed=1))) == 256
+
+
 def _scan(n: int = 3000, seed: int = 0) -> Scan:
     rng = np.random.default_rng(seed)
     points = rng.uniform(0, 4, size=(n, 3)).astype(np.float32)

@@ -32,7 +32,9 @@ def farthest_point_indices(
         (k,) int64 indices into ``points``. For k <= N: k distinct indices in ascending order
         (open3d returns the selection as a mask, so the greedy order is not kept). For k > N:
         every index once, then repeats drawn with the seed (the input is shorter than the
-        model's size).
+        model's size). A scan with fewer distinct positions than k (duplicated points, as
+        some exporters write): every distinct position, then the other indices drawn with
+        the seed, so the view still has k points.
     """
     n = int(points.shape[0])
     if n == 0 or k <= 0:
@@ -48,7 +50,12 @@ def farthest_point_indices(
     index = np.repeat(np.arange(n, dtype=np.float64)[:, None], 3, axis=1)
     cloud.colors = o3d.utility.Vector3dVector(index)
     picked = cloud.farthest_point_down_sample(k, start)
-    return np.asarray(picked.colors)[:, 0].astype(np.int64)
+    indices = np.asarray(picked.colors)[:, 0].astype(np.int64)
+    if len(indices) < k:  # open3d stops once every distinct position is taken
+        rest = np.setdiff1d(np.arange(n), indices)
+        fill = np.random.default_rng(seed).choice(rest, size=k - len(indices), replace=False)
+        indices = np.sort(np.concatenate([indices, fill]))
+    return indices
 
 
 def select_points(scan: Scan, indices: np.ndarray) -> Scan:
