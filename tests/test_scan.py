@@ -32,6 +32,11 @@ def test_valid_scan_passes_and_keeps_values():
         (dict(points=np.zeros((5, 3), np.int32)), "dtype"),
         (dict(points=np.array([[0, 0, np.nan]], np.float32)), "NaN"),
         (dict(points=np.array([[0, np.inf, 0]], np.float32)), "NaN/inf"),
+        (
+            dict(points=np.array([[1.0, 2.0, 3.0], [0, 0, 3e30]], np.float32)),
+            "1 rows beyond 10000 m",
+        ),
+        (dict(points=np.array([[5e5, 5.2e6, 30.0]], np.float32)), "local frame"),  # UTM
         (dict(walls=_wall(nx=0.5)), "length"),
         (dict(walls=_wall(nx=0.8, nz=0.6)), "non-horizontal"),
         (dict(colors=np.zeros((3, 3), np.uint8)), "rows"),

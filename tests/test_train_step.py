@@ -31,7 +31,12 @@ from omnipq.semi.refiner import InProcessRefiner, PseudoLabelBank, RefinedQuad
 from omnipq.training.data import StepInputStream, ViewCache
 from omnipq.training.records import StepInputs
 from omnipq.training.state import build_train_state, step_generator
-from omnipq.training.step import pseudo_label_loss, train_step
+from omnipq.training.step import (
+    MAX_SKIPPED_STEPS_IN_A_ROW,
+    DivergedError,
+    pseudo_label_loss,
+    train_step,
+)
 
 METHODS = (
     "supervised",
@@ -151,6 +156,47 @@ def test_every_method_runs_with_finite_metrics(method):
         assert metrics.qmt_weight == pytest.approx(config.semi.qmt_weight * sigmoid_rampup(1, 10))
     else:
         assert metrics.qmt == 0
+
+
+def test_a_step_with_nan_gradients_changes_no_weight_and_a_run_of_them_stops():
+    torch.manual_seed(0)
+    config = tiny_config("qmt")
+    state = build_train_state(config, "cpu")
+    stream = stream_for(config, *rooms())
+    train_step(state, next(stream), config, None, None, step_generator(0, 0))
+    # A NaN in one parameter's gradient, as an overflow in one batch would give.
+    poisoned = next(p for p in state.student.parameters() if p.requires_grad)
+    hook = poisoned.register_hook(lambda grad: grad * float("nan"))
+
+    def weights():
+        return [
+            p.detach().clone() for p in [*state.student.parameters(), *state.teacher.parameters()]
+        ]
+
+    before, moments = weights(), {k: v for k, v in state.optimizer.state_dict()["state"].items()}
+    lr_before = state.scheduler.get_last_lr()
+    metrics = train_step(state, next(stream), config, None, None, step_generator(0, 1))
+    assert metrics.update_skipped and not math.isfinite(metrics.grad_norm)
+    for a, b in zip(before, weights(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    after = state.optimizer.state_dict()["state"]
+    for key, value in moments.items():
+        for name in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(value[name], after[key][name], rtol=0, atol=0)
+    # The step is consumed: the schedule and the step counter go on.
+    assert state.step == 2 and state.scheduler.get_last_lr() != lr_before
+    hook.remove()
+    metrics = train_step(state, next(stream), config, None, None, step_generator(0, 2))
+    assert not metrics.update_skipped and state.skipped_in_a_row == 0
+    assert any(not torch.equal(a, b) for a, b in zip(before, weights(), strict=True))
+    # A run that keeps diverging stops, naming the step and its scans.
+    poisoned.register_hook(lambda grad: grad * float("nan"))
+    for step in range(3, 3 + MAX_SKIPPED_STEPS_IN_A_ROW - 1):
+        assert train_step(
+            state, next(stream), config, None, None, step_generator(0, step)
+        ).update_skipped
+    with pytest.raises(DivergedError, match=r"step 12: .* 10 steps in a row .*scans: lab"):
+        train_step(state, next(stream), config, None, None, step_generator(0, 12))
 
 
 def test_teacher_follows_the_ema_of_the_student():

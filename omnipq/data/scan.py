@@ -16,6 +16,10 @@ log = logging.getLogger(__name__)
 
 WALL_DIM = 8  # [cx, cy, cz, nx, ny, nz, w, h]
 MAX_WALLS = 32  # SceneCAD convention: at most 32 walls per scene
+# Points are metres in the room's frame. Past 10 km float32 no longer resolves a millimetre,
+# and coordinates like 1e30 overflow the model's squared distances into NaN: such a scan is
+# in other units, or georeferenced and not moved to a local origin.
+MAX_COORDINATE = 1e4
 UNIT_TOLERANCE = 1e-3  # |n| must be 1 within this
 HORIZONTAL_TOLERANCE = 1e-3  # |n_z| must be below this
 
@@ -98,6 +102,14 @@ def validate_scan(scan: Scan) -> Scan:
         raise ScanError(
             source,
             f"'points' has {int(bad.sum())} rows with NaN/inf (first at row {int(np.argmax(bad))})",
+        )
+    far = np.abs(points).max(axis=1) > MAX_COORDINATE
+    if far.any():
+        i = int(np.argmax(far))
+        raise ScanError(
+            source,
+            f"'points' has {int(far.sum())} rows beyond {MAX_COORDINATE:g} m of the origin "
+            f"(first at row {i}: {points[i].tolist()}); points must be metres in a local frame",
         )
     n = points.shape[0]
     colors = scan.colors

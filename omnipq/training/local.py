@@ -220,6 +220,7 @@ def train_local(
     started = time.perf_counter()
     first_step = state.step
     totals = {"requested": 0, "accepted": 0, "missed": 0}
+    skipped_updates = 0
     bar = None
     if progress:
         from tqdm import tqdm
@@ -241,6 +242,7 @@ def train_local(
             totals["requested"] += metrics.pseudo_labels_requested
             totals["accepted"] += metrics.pseudo_labels_accepted
             totals["missed"] += metrics.pseudo_labels_missed
+            skipped_updates += metrics.update_skipped
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{metrics.loss:.3f}")
@@ -294,6 +296,7 @@ def train_local(
         "num_bad_files": data.num_bad_files,
         "bad_files": [f"{path}: {problem}" for path, problem in data.bad_files],
         "pseudo_labels": totals,
+        "skipped_updates": skipped_updates,  # steps of this run with NaN or inf gradients
         "device": str(device),
         "eval_weights": "teacher" if state.teacher is not None else "student",
     }

@@ -47,6 +47,7 @@ class StepMetrics:
     ema_momentum: float = 0.0
     lr: float = 0.0
     grad_norm: float = 0.0
+    update_skipped: bool = False  # the gradients were not finite: no weight changed
     num_labelled: int = 0
     num_unlabelled: int = 0
 

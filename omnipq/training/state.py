@@ -34,6 +34,9 @@ class TrainState:
         scheduler: per-iteration LambdaLR (warmup + cosine).
         step: optimizer steps taken so far.
         config: the job the state was built from (stored in checkpoints).
+        skipped_in_a_row: the latest steps whose gradients were not finite, so their update
+            was skipped (``train_step``); not checkpointed: it only decides when a run that
+            keeps diverging stops.
     """
 
     student: nn.Module
@@ -42,6 +45,7 @@ class TrainState:
     scheduler: torch.optim.lr_scheduler.LambdaLR
     step: int
     config: JobConfig
+    skipped_in_a_row: int = 0
 
     @property
     def student_module(self) -> nn.Module:

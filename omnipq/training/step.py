@@ -22,6 +22,8 @@ Design choices (see the paper, Sec. III):
 
 from __future__ import annotations
 
+import logging
+import math
 import time
 
 import numpy as np
@@ -55,6 +57,8 @@ from omnipq.semi.refiner import (
 from omnipq.semi.support import quad_point_coverage, unsupported_score_loss
 from omnipq.training.records import StepInputs, StepMetrics
 from omnipq.training.state import TrainState
+
+LOG = logging.getLogger(__name__)
 
 # How long a synchronous step waits for its own refits before counting them as missed.
 SYNC_REFIT_TIMEOUT_S = 300.0
@@ -206,6 +210,31 @@ def pseudo_label_loss(
     return torch.stack(terms).mean(), len(terms)
 
 
+# Steps in a row without a finite gradient before a run stops: one odd batch is skipped, a
+# run that keeps producing them has diverged (a learning rate too high, a broken input).
+MAX_SKIPPED_STEPS_IN_A_ROW = 10
+
+
+class DivergedError(ValueError):
+    """A training whose gradients stayed NaN or inf for too many steps in a row."""
+
+
+def _skip_update(state: TrainState, loss: float, scan_ids: list[str]) -> None:
+    shown = ", ".join(scan_ids[:8]) + (", ..." if len(scan_ids) > 8 else "")
+    if state.skipped_in_a_row >= MAX_SKIPPED_STEPS_IN_A_ROW:
+        raise DivergedError(
+            f"step {state.step}: the gradients were NaN or inf for {state.skipped_in_a_row} "
+            f"steps in a row (loss {loss}; this step's scans: {shown}); the training has "
+            "diverged: lower optim.lr / optim.decoder_lr or set optim.grad_clip"
+        )
+    LOG.warning(
+        "step %d: NaN or inf gradient (loss %s), its update skipped (scans: %s)",
+        state.step,
+        loss,
+        shown,
+    )
+
+
 def train_step(
     state: TrainState,
     inputs: StepInputs,
@@ -319,11 +348,21 @@ def train_step(
     max_norm = config.optim.grad_clip if config.optim.grad_clip > 0 else float("inf")
     grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
     lr = float(state.optimizer.param_groups[0]["lr"])
-    state.optimizer.step()
+    # A NaN or inf gradient would make every weight NaN from here on (and the next
+    # checkpoint with them). The step is taken without its update instead: the schedule
+    # and the data position go on, so the run's path stays a function of the step. DDP has
+    # averaged the gradients before this, so every rank skips the same steps.
+    update_skipped = not math.isfinite(grad_norm)
+    if update_skipped:
+        state.skipped_in_a_row += 1
+        _skip_update(state, float(total.detach()), student_view.scan_ids)
+    else:
+        state.skipped_in_a_row = 0
+        state.optimizer.step()
     state.scheduler.step()
 
     momentum = 0.0
-    if state.teacher is not None:
+    if state.teacher is not None and not update_skipped:
         momentum = ema_momentum(state.step, semi.ema_max_momentum)
         update_teacher(state.teacher, state.student_module, momentum)
     step = state.step
@@ -351,6 +390,7 @@ def train_step(
         ema_momentum=momentum,
         lr=lr,
         grad_norm=grad_norm,
+        update_skipped=update_skipped,
         num_labelled=num_labelled,
         num_unlabelled=batch_size - num_labelled,
     )
