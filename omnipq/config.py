@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -542,8 +544,102 @@ def _plain(value):
     return value
 
 
+def _positive(v) -> bool:
+    return v > 0
+
+
+def _non_negative(v) -> bool:
+    return v >= 0
+
+
+def _unit(v) -> bool:
+    return 0 <= v <= 1
+
+
+# The range of every numeric setting a type alone does not bound, as (dotted key, test,
+# what it must be). A value outside it would fail late, deep in the model or the data code,
+# with a message that does not name the key (a batch of 0 scans, 0 heads, a momentum of 2).
+RANGES: tuple[tuple[str, Callable[[float], bool], str], ...] = (
+    *((f"model.{k}", _positive, "> 0") for k in ("num_points", "fp_channels", "num_proposals")),
+    *((f"model.{k}", _positive, "> 0") for k in ("d_model", "num_heads", "ffn_dim")),
+    ("model.num_layers", _non_negative, ">= 0"),
+    ("model.dropout", lambda v: 0 <= v < 1, "in [0, 1)"),
+    ("data.max_val_scans", _non_negative, ">= 0 (0: all)"),
+    ("data.presample_points", _non_negative, ">= 0 (0: off)"),
+    ("data.num_view_variants", _non_negative, ">= 0 (0: fresh views)"),
+    ("data.augment.max_jitter_deg", _non_negative, ">= 0"),
+    ("data.augment.scale_min", _positive, "> 0"),
+    ("optim.lr", _non_negative, ">= 0"),
+    ("optim.decoder_lr", _non_negative, ">= 0"),
+    ("optim.weight_decay", _non_negative, ">= 0"),
+    ("optim.grad_clip", _non_negative, ">= 0 (0: off)"),
+    ("optim.warmup_steps", _non_negative, ">= 0"),
+    ("optim.min_lr_ratio", _unit, "in [0, 1]"),
+    ("semi.ema_max_momentum", lambda v: 0 <= v < 1, "in [0, 1)"),
+    ("semi.qmt_weight", _non_negative, ">= 0"),
+    ("semi.qmt_rampup_steps", _non_negative, ">= 0"),
+    ("semi.gmf_weight", _non_negative, ">= 0"),
+    ("semi.gmf_epsilon", _positive, "> 0"),
+    ("semi.gmf_min_score", _unit, "in [0, 1]"),
+    ("semi.gmf_num_candidates", _positive, "> 0"),
+    ("semi.gmf_min_points", _positive, "> 0"),
+    ("semi.gmf_num_size_samples", _positive, "> 0"),
+    ("semi.unlabelled_per_batch", _non_negative, ">= 0 (0: the labelled batch size)"),
+    ("eval.nms_iou", _unit, "in [0, 1]"),
+    ("eval.score_threshold", _unit, "in [0, 1]"),
+    ("eval.corner_tolerance", _positive, "> 0"),
+    ("eval.wall_thickness", _positive, "> 0"),
+    ("eval.refine_steps", _non_negative, ">= 0"),
+    ("train.num_steps", _non_negative, ">= 0"),
+    ("train.batch_size", _positive, "> 0"),
+    *((f"train.{k}", _non_negative, ">= 0 (0: off)") for k in ("eval_every", "checkpoint_every")),
+    ("train.log_every", _non_negative, ">= 0 (0: off)"),
+    ("train.num_threads", _non_negative, ">= 0 (0: torch's default)"),
+    ("train.metrics_port", lambda v: 0 <= v <= 65535, "a port in [0, 65535] (0: off)"),
+    ("ray.num_workers", _positive, "> 0"),
+    *((f"ray.{k}", _positive, "> 0") for k in ("cpus_per_worker", "cpus_per_data_task")),
+    ("ray.num_gmf_actors", _positive, "> 0"),
+    ("ray.cpus_per_gmf_actor", _positive, "> 0"),
+    ("ray.gmf_queue_size", _positive, "> 0"),
+    ("ray.gmf_timeout_s", _positive, "> 0"),
+    ("ray.max_failures", lambda v: v >= -1, ">= -1 (-1: no limit)"),
+    ("ray.num_checkpoints_to_keep", _positive, "> 0"),
+    ("ray.object_store_memory_mb", _non_negative, ">= 0 (0: Ray's default)"),
+)
+
+
+def _check_ranges(config: JobConfig) -> None:
+    for key, within, requirement in RANGES:
+        value = config
+        for part in key.split("."):
+            value = getattr(value, part)
+        # NaN fails every comparison, so `not within` alone would let it through some tests.
+        if not math.isfinite(value) or not within(value):
+            raise ConfigError(f"{key}: must be {requirement}, got {value}")
+    augment = config.data.augment
+    if augment.scale_min > augment.scale_max:
+        raise ConfigError(
+            f"data.augment.scale_min ({augment.scale_min}) is above scale_max ({augment.scale_max})"
+        )
+    points = config.model.num_points
+    for level, sa in enumerate(config.model.set_abstraction):
+        key = f"model.set_abstraction[{level}]"
+        if sa.num_centers <= 0 or sa.num_neighbors <= 0 or not sa.radius > 0:
+            raise ConfigError(f"{key}: num_centers, num_neighbors and radius must be > 0")
+        if not sa.mlp or min(sa.mlp) <= 0:
+            raise ConfigError(f"{key}: mlp must list at least one width, each > 0")
+        if sa.num_centers > points:
+            # Each level samples its centres from the level below (the view at level 0).
+            raise ConfigError(
+                f"{key}: {sa.num_centers} centres from the {points} points below it "
+                "(model.num_points or the level before)"
+            )
+        points = sa.num_centers
+
+
 def validate_config(config: JobConfig) -> None:
     """Cross-field checks that a type alone cannot express."""
+    _check_ranges(config)
     if config.train.seed < 0:
         # Every derived stream (views, rank offsets, refit draws) goes through SeedSequence.
         raise ConfigError(f"train.seed: {config.train.seed} is negative; use a seed >= 0")

@@ -57,6 +57,52 @@ def test_wrong_type_is_an_error_naming_the_key():
         config_from_dict({"ray": {"max_data_tasks": -1}})
 
 
+@pytest.mark.parametrize(
+    "table, key, value, message",
+    [
+        ("model", "num_heads", 0, "model.num_heads: must be > 0, got 0"),
+        ("model", "num_proposals", 0, "model.num_proposals: must be > 0"),
+        ("model", "dropout", 1.5, r"model.dropout: must be in \[0, 1\)"),
+        ("train", "batch_size", 0, "train.batch_size: must be > 0"),
+        ("train", "batch_size", -1, "train.batch_size: must be > 0, got -1"),
+        ("train", "num_steps", -5, "train.num_steps: must be >= 0"),
+        ("train", "num_threads", -2, "train.num_threads"),
+        ("optim", "lr", float("nan"), "optim.lr: must be >= 0, got nan"),
+        ("optim", "lr", -1e-3, "optim.lr: must be >= 0"),
+        ("semi", "ema_max_momentum", 2.0, r"semi.ema_max_momentum: must be in \[0, 1\)"),
+        ("eval", "nms_iou", 7.0, r"eval.nms_iou: must be in \[0, 1\]"),
+        ("eval", "score_threshold", -0.1, "eval.score_threshold"),
+        ("eval", "corner_tolerance", 0.0, "eval.corner_tolerance: must be > 0"),
+        ("data", "max_val_scans", -1, "data.max_val_scans"),
+        ("data", "presample_points", -100, "data.presample_points"),
+        ("ray", "num_workers", 0, "ray.num_workers: must be > 0"),
+    ],
+)
+def test_a_value_out_of_its_range_is_an_error_naming_the_key(table, key, value, message):
+    with pytest.raises(ConfigError, match=message):
+        config_from_dict({table: {key: value}})
+
+
+def test_model_levels_and_augment_ranges_are_checked():
+    with pytest.raises(ConfigError, match="scale_min .* is above scale_max"):
+        config_from_dict({"data": {"augment": {"scale_min": 1.2, "scale_max": 1.1}}})
+    # The first level samples its centres from the view: 512 of a 100-point view cannot be.
+    with pytest.raises(ConfigError, match=r"set_abstraction\[0\]: 512 centres from the 100"):
+        config_from_dict({"model": {"num_points": 100}})
+    levels = [dict(num_centers=64, radius=0.5, num_neighbors=8, mlp=[16])]
+    with pytest.raises(ConfigError, match=r"set_abstraction\[1\]: 128 centres from the 64"):
+        config_from_dict(
+            {"model": {"set_abstraction": [*levels, {**levels[0], "num_centers": 128}]}}
+        )
+    with pytest.raises(ConfigError, match=r"set_abstraction\[0\]: mlp"):
+        config_from_dict({"model": {"set_abstraction": [{**levels[0], "mlp": []}]}})
+    with pytest.raises(ConfigError, match=r"set_abstraction\[0\]: num_centers"):
+        config_from_dict({"model": {"set_abstraction": [{**levels[0], "radius": -1.0}]}})
+    # The presets and every default lie inside the ranges.
+    for preset in ("tiny", "small", "paper"):
+        config_from_dict({"model": {"preset": preset}})
+
+
 def test_gmf_on_the_whole_view_is_warned(caplog):
     whole = {"semi": {"method": "qmt_gmf", "gmf_num_candidates": 4096}}
     with caplog.at_level("WARNING", logger="omnipq.config"):
