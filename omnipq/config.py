@@ -590,6 +590,7 @@ RANGES: tuple[tuple[str, Callable[[float], bool], str], ...] = (
     ("eval.corner_tolerance", _positive, "> 0"),
     ("eval.wall_thickness", _positive, "> 0"),
     ("eval.refine_steps", _non_negative, ">= 0"),
+    ("eval.min_coverage", _unit, "in [0, 1] (0: off)"),
     ("train.num_steps", _non_negative, ">= 0"),
     ("train.batch_size", _positive, "> 0"),
     *((f"train.{k}", _non_negative, ">= 0 (0: off)") for k in ("eval_every", "checkpoint_every")),
@@ -608,14 +609,23 @@ RANGES: tuple[tuple[str, Callable[[float], bool], str], ...] = (
 )
 
 
-def _check_ranges(config: JobConfig) -> None:
+def check_ranges(section, prefix: str = "") -> None:
+    """Check ``section`` (the job, or one of its tables named ``prefix``, e.g. ``"eval"``)
+    against :data:`RANGES`; raises ConfigError naming the first key out of its range."""
+    head = f"{prefix}." if prefix else ""
     for key, within, requirement in RANGES:
-        value = config
-        for part in key.split("."):
+        if not key.startswith(head):
+            continue
+        value = section
+        for part in key[len(head) :].split("."):
             value = getattr(value, part)
         # NaN fails every comparison, so `not within` alone would let it through some tests.
         if not math.isfinite(value) or not within(value):
             raise ConfigError(f"{key}: must be {requirement}, got {value}")
+
+
+def _check_ranges(config: JobConfig) -> None:
+    check_ranges(config)
     augment = config.data.augment
     if augment.scale_min > augment.scale_max:
         raise ConfigError(
@@ -671,8 +681,6 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError("semi.gmf_delivery_lag must be >= 0 (0: as each refit is back)")
     if config.semi.gmf_refit_steps < 1 or config.semi.gmf_reach < 0:
         raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")
-    if not 0 <= config.eval.min_coverage <= 1:
-        raise ConfigError("eval.min_coverage must be in [0, 1] (0: off)")
     if config.semi.method == "support" and config.semi.support_weight <= 0:
         raise ConfigError("semi.method = 'support' needs semi.support_weight > 0")
     if config.semi.support_weight < 0 or not 0 <= config.semi.support_min_coverage <= 1:

@@ -181,3 +181,27 @@ def test_job_file_synthesize_table_errors_name_the_file_and_key(tmp_path):
     path.write_text('[synthesize.val]\ndomain = "arkit"\nnum_scans = "many"\n')
     with pytest.raises(ConfigError, match="synthesize.val.num_scans: expected an integer"):
         load_job(path, [])
+
+
+def test_the_command_lines_postprocess_options_are_range_checked():
+    import argparse
+
+    from omnipq.config import EvalConfig
+    from omnipq.evaluation.predictions import run_score
+    from omnipq.training.predict import eval_config_from_args
+
+    flags = dict(score_threshold=None, nms_iou=None, refine_steps=None, min_coverage=None)
+    good = eval_config_from_args(EvalConfig(), argparse.Namespace(**{**flags, "nms_iou": 0.3}))
+    assert good.nms_iou == 0.3
+    for name, value, message in [
+        ("nms_iou", 5.0, r"eval.nms_iou: must be in \[0, 1\], got 5.0"),
+        ("score_threshold", float("nan"), "eval.score_threshold: .* got nan"),
+        ("refine_steps", -3, "eval.refine_steps: must be >= 0"),
+        ("min_coverage", 2.0, "eval.min_coverage"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            eval_config_from_args(EvalConfig(), argparse.Namespace(**{**flags, name: value}))
+    # `omnipq score` refuses them before it reads any file.
+    args = argparse.Namespace(predictions="/no/such.json", data="/no/such", nms_iou=-1.0)
+    with pytest.raises(ConfigError, match="eval.nms_iou"):
+        run_score(args)

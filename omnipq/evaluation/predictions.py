@@ -19,7 +19,7 @@ from dataclasses import replace
 import fsspec
 import numpy as np
 
-from omnipq.config import EvalConfig
+from omnipq.config import EvalConfig, check_ranges
 from omnipq.data.store import read_folder, resolve_location
 from omnipq.evaluation.metric import PRED_DIM, evaluate_layouts
 from omnipq.training.records import EvalResult
@@ -159,6 +159,7 @@ def run_score(args) -> int:
         if getattr(args, name, None) is not None
     }
     config = replace(config, **overrides)
+    check_ranges(config, "eval")
     predictions = read_predictions(args.predictions)
     result = score_predictions(predictions, args.data, config, source=args.predictions)
     print(json.dumps(result.as_dict()))

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from omnipq.config import EvalConfig, JobConfig, ModelConfig, SemiConfig
+from omnipq.config import EvalConfig, JobConfig, ModelConfig, SemiConfig, check_ranges
 from omnipq.data.batch import collate_scans
 from omnipq.data.scan import Scan
 from omnipq.training.records import EvalResult
@@ -210,7 +210,9 @@ def eval_config_from_args(config: EvalConfig, args: argparse.Namespace) -> EvalC
         changes["refine_steps"] = int(args.refine_steps)
     if getattr(args, "min_coverage", None) is not None:
         changes["min_coverage"] = float(args.min_coverage)
-    return dataclasses.replace(config, **changes)
+    config = dataclasses.replace(config, **changes)
+    check_ranges(config, "eval")
+    return config
 
 
 def read_input_scans(path: str) -> list[Scan]:
