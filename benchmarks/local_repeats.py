@@ -51,7 +51,9 @@ def main() -> int:
             unlabelled_per_batch=args.unlabelled,
         )
         job = replace(job, semi=semi, train=replace(job.train, num_threads=args.threads))
-        train_local(job, resume=False, progress=False, max_steps_this_run=args.steps)
+        train_local(
+            job, resume=False, progress=False, max_steps_this_run=args.steps, overwrite=True
+        )
         runs.append(read_lines(job))
     differing_runs = differing_lines = 0
     for run in runs[1:]:

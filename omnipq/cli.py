@@ -100,7 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = commands.add_parser("train", help="train in the local single-process mode (no Ray)")
     train.add_argument("--config", required=True, help="job TOML file (see jobs/)")
-    train.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    again = train.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    again.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start again over a run folder that holds a checkpoint (replaces it and its log)",
+    )
     train.add_argument(
         "--set",
         action="append",

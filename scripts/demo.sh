@@ -11,7 +11,7 @@ if [ ! -d "$DATA/train" ]; then
   "$OMNIPQ" data synth --domain scannet --num-scans 40 --seed 1 --out "$DATA/val"
 fi
 "$OMNIPQ" data stats "$DATA/train"
-"$OMNIPQ" train --config jobs/demo.toml
+"$OMNIPQ" train --config jobs/demo.toml --overwrite  # a new demo each time
 echo "== held-out evaluation (standard protocol, plus strict one-to-one F1) =="
 "$OMNIPQ" eval --checkpoint runs/demo/checkpoint.pt --data "$DATA/val"
 echo "== the same, each kept wall refitted 5 times to the scan's own points (--refine-steps) =="

@@ -195,6 +195,25 @@ def read_lines(config: JobConfig) -> list[dict]:
     return [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
+def test_a_fresh_run_over_a_run_with_a_checkpoint_is_refused(dataset, tmp_path):
+    from omnipq.cli import build_parser
+    from omnipq.training.local import RunExistsError
+
+    config = job(dataset, tmp_path, "supervised")
+    config.run_dir.mkdir(parents=True)
+    (config.run_dir / "checkpoint.pt").write_bytes(b"a long run's weights")
+    (config.run_dir / "metrics.jsonl").write_text('{"kind": "train", "step": 0}\n')
+    with pytest.raises(RunExistsError, match="--resume to continue it, --overwrite"):
+        train_local(config, resume=False, progress=False)
+    # Nothing of the run was touched.
+    assert (config.run_dir / "checkpoint.pt").read_bytes() == b"a long run's weights"
+    assert (config.run_dir / "metrics.jsonl").read_text() == '{"kind": "train", "step": 0}\n'
+    parser = build_parser()
+    assert parser.parse_args(["train", "--config", "x.toml", "--overwrite"]).overwrite
+    with pytest.raises(SystemExit):  # one or the other
+        parser.parse_args(["train", "--config", "x.toml", "--overwrite", "--resume"])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["qmt", "qmt_gmf", "qmt_gmf_scheduled"])
 def test_resume_is_an_exact_continuation(dataset, tmp_path, method, caplog):

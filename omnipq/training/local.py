@@ -157,12 +157,17 @@ def _build_gmf(config: JobConfig) -> LocalGmf | None:
     return LocalGmf(refiner, computer, PseudoLabelBank(), config.semi.gmf_async)
 
 
+class RunExistsError(ValueError):
+    """A fresh training asked for in a run folder that holds another run's checkpoint."""
+
+
 def train_local(
     config: JobConfig,
     resume: bool,
     sink: MetricsSink | None = None,
     max_steps_this_run: int | None = None,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> dict:
     """Train ``config`` in this process; returns the run summary (also ``<run_dir>/metrics.json``).
 
@@ -172,6 +177,9 @@ def train_local(
             checkpoint holds the weights, optimizer, schedule and torch RNG).
         max_steps_this_run: stop (with a checkpoint, as if interrupted) after this many
             steps; None runs to ``train.num_steps``.
+        overwrite: without ``resume``, start again over a run folder that already holds a
+            checkpoint (its log and checkpoint are replaced); otherwise that is refused, so
+            a forgotten ``--resume`` does not erase a long run.
     """
     if sink is None and config.train.metrics_port > 0:
         from omnipq.monitoring.prometheus import PrometheusSink
@@ -188,6 +196,11 @@ def train_local(
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / CHECKPOINT_NAME
     metrics_path = run_dir / "metrics.jsonl"
+    if not resume and not overwrite and checkpoint_path.exists():
+        raise RunExistsError(
+            f"{run_dir} already holds a run ({checkpoint_path}): pass --resume to continue "
+            "it, --overwrite to start it again, or set run.name for a new one"
+        )
 
     data = load_local_data(config, progress=progress)
     state = build_train_state(config, device)
@@ -323,11 +336,13 @@ def _checkpoint(path: Path, state: TrainState, sink: MetricsSink, gmf: LocalGmf 
 
 
 def run_train(args: argparse.Namespace) -> int:
-    """``omnipq train --config jobs/X.toml [--resume] [--set section.key=value ...]``."""
+    """``omnipq train --config jobs/X.toml [--resume | --overwrite] [--set section.key=value]``."""
     # The same job files as ``python -m omnipq.job``: their [synthesize] folders are
     # generated here too when missing.
     config, specs = load_job(args.config, list(getattr(args, "set", []) or []))
     ensure_synthetic_data(config.data, specs)
-    summary = train_local(config, resume=bool(args.resume))
+    summary = train_local(
+        config, resume=bool(args.resume), overwrite=bool(getattr(args, "overwrite", False))
+    )
     print(json.dumps({k: v for k, v in summary.items() if k != "bad_files"}, indent=2))
     return 0
