@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--annotations", default=None, help="ARKitScenes annotation folder")
     convert.add_argument("--out", required=True)
     convert.add_argument("--normals", action="store_true", help="estimate point normals (open3d)")
+    convert.add_argument(
+        "--overwrite", action="store_true", help="replace scans already in --out (default: skip)"
+    )
     convert.set_defaults(run=_handler("omnipq.data.convert:run_convert"))
 
     stats = data_commands.add_parser("stats", help="print statistics of a dataset folder")

@@ -421,6 +421,31 @@ def test_convert_arkit_and_pointcloud(shared_data, tmp_path):
     assert len(list(out2.glob("*.npz"))) == 4  # 3 ply + 1 npy; broken.txt skipped
 
 
+def test_convert_keeps_a_scan_already_in_the_output_unless_told_to_overwrite(tmp_path):
+    from omnipq.data.store import write_scan
+
+    rng = np.random.default_rng(4)
+    out = tmp_path / "dataset"
+    walls = np.array([[0, 0, 1, 1, 0, 0, 2, 2]], np.float32)
+    labelled = Scan("room", rng.normal(size=(40, 3)).astype(np.float32), walls=walls)
+    write_scan(labelled, str(out))
+    src = tmp_path / "clouds"
+    src.mkdir()
+    np.save(src / "room.npy", rng.normal(size=(50, 3)).astype(np.float32))
+    np.save(src / "hall.npy", rng.normal(size=(60, 3)).astype(np.float32))
+    report = convert_scans("pointcloud", src, str(out))
+    assert [Path(p).name for p in report.written] == ["hall.npz"]
+    ((source, reason),) = report.skipped
+    assert source == str(src / "room.npy") and "room.npz: already exists" in reason
+    kept = read_scan(str(out / "room.npz"))
+    np.testing.assert_array_equal(kept.walls, walls)  # the labelled scan is whole
+    # --overwrite replaces it with the conversion.
+    assert (
+        run_convert(_args(format="pointcloud", input=str(src), out=str(out), overwrite=True)) == 0
+    )
+    assert read_scan(str(out / "room.npz")).walls is None
+
+
 def test_convert_skips_a_second_input_with_the_same_scan_id(tmp_path):
     # room.npy and room.ply both become scan "room": the second must not replace the first.
     rng = np.random.default_rng(2)

@@ -113,8 +113,11 @@ def convert_scans(
     out: str,
     annotations: str | Path | None = None,
     normals: bool = False,
+    overwrite: bool = False,
 ) -> ConvertReport:
-    """Convert every scan of ``input_path`` into ``out`` (a folder or URL; see module doc)."""
+    """Convert every scan of ``input_path`` into ``out`` (a folder or URL; see module doc).
+
+    A scan whose file is already in ``out`` is skipped (and reported) unless ``overwrite``."""
     if format not in FORMATS:
         raise ValueError(f"--format {format!r} is not one of {FORMATS}")
     input_path = Path(input_path)
@@ -149,7 +152,7 @@ def convert_scans(
                 )
             if normals:
                 scan = validate_scan(ensure_normals(scan))
-            report.written.append(write_scan(scan, out))
+            report.written.append(write_scan(scan, out, overwrite=overwrite))
         except Exception as error:  # noqa: BLE001 - one bad input never ends a conversion
             log.warning("skipping %s: %s", source, error)
             report.skipped.append((source, str(error)))
@@ -160,11 +163,19 @@ def convert_scans(
 
 
 def run_convert(args: argparse.Namespace) -> int:
-    """``omnipq data convert --format F --input PATH --out DIR [--annotations DIR] [--normals]``.
+    """``omnipq data convert --format F --input PATH --out DIR [--annotations DIR] [--normals]
+    [--overwrite]``.
 
     Returns 0 when at least one scan was written, 1 otherwise.
     """
-    report = convert_scans(args.format, args.input, args.out, args.annotations, args.normals)
+    report = convert_scans(
+        args.format,
+        args.input,
+        args.out,
+        args.annotations,
+        args.normals,
+        overwrite=bool(getattr(args, "overwrite", False)),
+    )
     print(f"{report.summary()} -> {args.out}")
     for source, reason in report.skipped:
         print(f"  skipped {source}: {reason}")

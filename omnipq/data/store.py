@@ -212,15 +212,20 @@ def write_scan(
     folder: str,
     fs: fsspec.AbstractFileSystem | None = None,
     storage_options: dict | None = None,
+    overwrite: bool = True,
 ) -> str:
     """Write ``<folder>/<scan_id>.npz`` and return its path (URL for remote stores).
 
     Locally the file appears atomically (temporary file in the same folder, then
     rename), so a reader never sees half a scan; an S3 PUT is atomic already.
+    ``overwrite=False``: a scan already there is kept and ScanError names it (a conversion
+    into a folder of labelled scans must not replace one with an unlabelled one).
     """
     fs, inner_folder = resolve_location(folder, fs, storage_options)
     path = posixpath.join(inner_folder, scan.scan_id + SCAN_SUFFIX)
     _check_scan_id(scan.scan_id, _display_path(fs, path))
+    if not overwrite and fs.exists(path):
+        raise ScanError(_display_path(fs, path), "already exists (--overwrite replaces it)")
     data = encode_scan(scan)
     if _is_local(fs):
         write_atomically(path, lambda out: out.write(data))
