@@ -421,6 +421,35 @@ def test_convert_arkit_and_pointcloud(shared_data, tmp_path):
     assert len(list(out2.glob("*.npz"))) == 4  # 3 ply + 1 npy; broken.txt skipped
 
 
+def test_a_truncated_ply_is_refused_not_filled_in(tmp_path):
+    # open3d reads a PLY cut short with a warning only, and hands back the header's number of
+    # points, the missing ones zeros or stale memory.
+    points = np.random.default_rng(5).uniform(0, 4, size=(2000, 3)).astype(np.float32)
+    whole = tmp_path / "whole.ply"
+    write_point_cloud(Scan("x", points), whole)
+    np.testing.assert_allclose(load_point_cloud(whole).points, points, atol=1e-6)
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.ply"
+    cut.write_bytes(data[: len(data) - 24 * 1900])  # 100 of 2000 float64 xyz rows remain
+    with pytest.raises(
+        ScanError, match="cut.ply: truncated PLY: .* 2000 vertices, the file holds 100"
+    ):
+        load_point_cloud(cut)
+    header = "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
+    header += "property float z\nend_header\n"
+    rows = "".join(f"{i} {i} 1\n" for i in range(5))
+    (tmp_path / "ascii.ply").write_text(header + rows)
+    assert load_point_cloud(tmp_path / "ascii.ply").num_points == 5
+    (tmp_path / "short.ply").write_text(header + rows[:12])
+    with pytest.raises(
+        ScanError, match="short.ply: truncated PLY: .* 5 vertices, the file holds 2"
+    ):
+        load_point_cloud(tmp_path / "short.ply")
+    (tmp_path / "noheader.ply").write_text("ply\nformat ascii 1.0\nelement vertex 5\n")
+    with pytest.raises(ScanError, match="no end_header"):
+        load_point_cloud(tmp_path / "noheader.ply")
+
+
 def test_convert_keeps_a_scan_already_in_the_output_unless_told_to_overwrite(tmp_path):
     from omnipq.data.store import write_scan
 

@@ -54,6 +54,61 @@ def _unit_rows(normals: np.ndarray) -> np.ndarray:
     return (normals / norm).astype(np.float32)
 
 
+# Bytes of each PLY scalar type (both spellings of the format's names).
+PLY_TYPE_SIZES = {
+    **dict.fromkeys(("char", "uchar", "int8", "uint8"), 1),
+    **dict.fromkeys(("short", "ushort", "int16", "uint16"), 2),
+    **dict.fromkeys(("int", "uint", "float", "int32", "uint32", "float32"), 4),
+    **dict.fromkeys(("double", "float64"), 8),
+}
+
+
+def _check_ply_complete(path: Path) -> None:
+    """Refuse a PLY whose body holds fewer vertices than its header declares.
+
+    open3d reads such a file with a warning and no error, and keeps the declared number of
+    points: the missing ones come back as zeros or as whatever its buffer held, which would
+    enter a dataset as real geometry. Only the common layout is checked (the vertex element
+    first, scalar properties); any other passes to open3d as it is.
+    """
+    source = str(path)
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise ScanError(source, "not a PLY file (no 'ply' magic line)")
+        fmt, elements = None, []  # [(name, count, [property sizes or None for a list])]
+        for raw in f:
+            words = raw.decode("ascii", "replace").split()
+            if not words or words[0] in ("comment", "obj_info"):
+                continue
+            if words[0] == "end_header":
+                break
+            if words[0] == "format" and len(words) > 1:
+                fmt = words[1]
+            elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+                elements.append((words[1], int(words[2]), []))
+            elif words[0] == "property" and elements:
+                size = None if words[1] == "list" else PLY_TYPE_SIZES.get(words[1])
+                elements[-1][2].append(size)
+        else:
+            raise ScanError(source, "PLY header has no end_header line")
+        if not elements or elements[0][0] != "vertex" or None in elements[0][2]:
+            return
+        _, declared, sizes = elements[0]
+        if fmt == "ascii":
+            held = 0
+            for line in f:
+                if line.strip():
+                    held += 1
+                    if held >= declared:
+                        return
+        else:
+            held = (path.stat().st_size - f.tell()) // max(1, sum(sizes))
+    if held < declared:
+        raise ScanError(
+            source, f"truncated PLY: its header declares {declared} vertices, the file holds {held}"
+        )
+
+
 def load_point_cloud(
     path: str | Path, domain: str = "pointcloud", scan_id: str | None = None
 ) -> Scan:
@@ -70,6 +125,8 @@ def load_point_cloud(
         raise ScanError(source, "no such file")
     colors = normals = None
     if suffix in OPEN3D_SUFFIXES:
+        if suffix == ".ply":
+            _check_ply_complete(path)
         cloud = open3d().io.read_point_cloud(source)
         if not cloud.has_points():
             raise ScanError(source, "open3d read no points (empty or unreadable file)")
