@@ -395,6 +395,7 @@ def test_run_score_prints_one_json(tmp_path, capsys):
     assert (out["num_pred"], out["num_gt"], out["tp"]) == (2, 3, 1)
     assert out["precision"] == pytest.approx(0.5) and out["recall"] == pytest.approx(1 / 3)
     assert out["f1"] == pytest.approx(0.4) and "strict_f1" in out
+    assert out["num_without_predictions"] == 1  # r2, scored as no walls
     # A stricter score threshold from the command line drops the 0.8 FP.
     run_score(Namespace(predictions=path, data=data, score_threshold=0.85, nms_iou=None))
     assert json.loads(capsys.readouterr().out)["num_pred"] == 1

@@ -124,6 +124,9 @@ def test_list_scan_paths_sorted_only_npz(tmp_path):
 def test_missing_folder_is_scan_error(tmp_path):
     with pytest.raises(ScanError, match="does not exist"):
         list_scan_paths(str(tmp_path / "nope"))
+    (tmp_path / "scan.npz").write_bytes(b"x")
+    with pytest.raises(ScanError, match="scan.npz: is a file, not a folder of scans"):
+        list_scan_paths(str(tmp_path / "scan.npz"))
 
 
 def test_invalid_scan_id_rejected(tmp_path):

@@ -247,7 +247,10 @@ def list_scan_paths(
     # Another process may have written since this filesystem listed the folder.
     fs.invalidate_cache(inner)
     if not fs.isdir(inner):
-        raise ScanError(_display_path(fs, inner), "folder does not exist")
+        problem = (
+            "is a file, not a folder of scans" if fs.isfile(inner) else "folder does not exist"
+        )
+        raise ScanError(_display_path(fs, inner), problem)
     entries = fs.ls(inner, detail=True)
     paths = [
         e["name"]

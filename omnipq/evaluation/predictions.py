@@ -118,7 +118,8 @@ def score_predictions(
 ) -> EvalResult:
     """Score predictions against the labelled scans of a folder.
 
-    Labelled scans without predictions count as zero predictions. A prediction for a scan
+    Labelled scans without predictions count as zero predictions, with a warning and their
+    number in ``extra['num_without_predictions']``. A prediction for a scan
     the folder lacks is an error; one for an unlabelled scan is skipped with a warning
     (counted in ``extra['num_unlabelled_skipped']``). Unreadable scans are an error: a
     score over part of the set would look like a score over all of it.
@@ -142,8 +143,22 @@ def score_predictions(
     if not ground_truth:
         raise PredictionsError(data_folder, "no labelled scans to score against")
     scored = {k: v for k, v in predictions.items() if k in ground_truth}
+    missing = len(ground_truth) - len(scored)
+    if missing:
+        # Counted as scans with no wall predicted, which is the protocol; but a file that
+        # covers part of the folder is more often a partial run than an empty prediction.
+        log.warning(
+            "%s: %d of the %d labelled scans in %s have no predictions; scored as no walls",
+            source,
+            missing,
+            len(ground_truth),
+            data_folder,
+        )
     result = evaluate_layouts(scored, ground_truth, config)
-    return replace(result, extra={"num_unlabelled_skipped": len(skipped)})
+    return replace(
+        result,
+        extra={"num_unlabelled_skipped": len(skipped), "num_without_predictions": missing},
+    )
 
 
 def run_score(args) -> int:
