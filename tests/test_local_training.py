@@ -195,6 +195,21 @@ def read_lines(config: JobConfig) -> list[dict]:
     return [json.loads(x) for x in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
+def test_predict_reads_a_folder_past_its_bad_files_and_names_them(dataset, tmp_path):
+    from omnipq.training.predict import read_input_scans
+
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    good = sorted(dataset["val"].glob("*.npz"))[0]
+    (folder / good.name).write_bytes(good.read_bytes())
+    (folder / "cut.npz").write_bytes(good.read_bytes()[:100])
+    (folder / "noise.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 9\n")
+    scans, bad = read_input_scans(str(folder))
+    assert [s.scan_id for s in scans] == [good.stem]
+    assert sorted(Path(path).name for path, _ in bad) == ["cut.npz", "noise.ply"]
+    assert all(problem for _, problem in bad)
+
+
 def test_a_fresh_run_over_a_run_with_a_checkpoint_is_refused(dataset, tmp_path):
     from omnipq.cli import build_parser
     from omnipq.training.local import RunExistsError

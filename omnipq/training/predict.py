@@ -215,26 +215,29 @@ def eval_config_from_args(config: EvalConfig, args: argparse.Namespace) -> EvalC
     return config
 
 
-def read_input_scans(path: str) -> list[Scan]:
-    """One scan file (npz / ply / pcd) or a folder of them; bad files are logged and skipped."""
+def read_input_scans(path: str) -> tuple[list[Scan], list[tuple[str, str]]]:
+    """One scan file (npz / ply / pcd) or a folder of them: (the scans, the bad files as
+    (path, problem)); in a folder bad files are logged and skipped, a single one raises."""
     from omnipq.data.scan import ScanError
     from omnipq.data.store import read_folder, read_scan
 
     local = Path(path)
     if "://" not in path and local.is_dir():
-        scans = list(read_folder(path).scans)
+        report = read_folder(path)
+        scans, bad = list(report.scans), list(report.errors)
         for file in sorted(local.iterdir()):
             if file.suffix.lower() in POINT_CLOUD_SUFFIXES:
                 try:
                     scans.append(_read_point_cloud(file))
                 except ScanError as error:
                     log.warning("skipping %s", error)
+                    bad.append((str(file), error.problem))
         if not scans:
             raise FileNotFoundError(f"{path}: no readable .npz/.ply/.pcd scans in this folder")
-        return scans
+        return scans, bad
     if local.suffix.lower() in POINT_CLOUD_SUFFIXES:
-        return [_read_point_cloud(local)]
-    return [read_scan(path)]
+        return [_read_point_cloud(local)], []
+    return [read_scan(path)], []
 
 
 def _read_point_cloud(path: Path) -> Scan:
@@ -279,11 +282,17 @@ def run_predict(args: argparse.Namespace) -> int:
 
     model, config, weights = inference_model(args.checkpoint, getattr(args, "weights", "auto"))
     eval_config = eval_config_from_args(config.eval, args)
-    scans = read_input_scans(args.input)
+    scans, bad = read_input_scans(args.input)
     predictions = {s.scan_id: predict_walls(model, config, s, eval_config) for s in scans}
     write_predictions(args.output, predictions)
     total = sum(len(p) for p in predictions.values())
-    summary = {"output": str(args.output), "num_scans": len(scans), "num_walls": total}
+    summary = {
+        "output": str(args.output),
+        "num_scans": len(scans),
+        "num_walls": total,
+        "num_bad_files": len(bad),
+        "bad_files": [f"{file}: {problem}" for file, problem in bad],
+    }
     print(json.dumps({**summary, "weights": weights}))
     return 0
 
