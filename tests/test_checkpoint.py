@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import random
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,6 +119,13 @@ def test_truncated_file_is_a_checkpoint_error(tmp_path):
         load_model_for_inference(path)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_checkpoint(tmp_path / "missing.pt", state)
+    # A file with pickled objects: refused in one line, with no advice to load it unsafely.
+    torch.save({"format": "omnipq-checkpoint-1", "hook": Path("x")}, path)
+    with pytest.raises(CheckpointError) as refused:
+        load_checkpoint(path, state)
+    message = str(refused.value)
+    assert "weights-only load refuses" in message and "weights_only=False" not in message
+    assert "\n" not in message
 
 
 def test_other_model_config_is_a_checkpoint_error(tmp_path):

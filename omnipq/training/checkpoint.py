@@ -71,11 +71,24 @@ def read_checkpoint(path: str | Path, map_location: torch.device | str = "cpu") 
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # truncated zip, not a torch file, unsafe pickle ...
         raise CheckpointError(
-            path, f"not a readable checkpoint (corrupt or truncated?): {error}"
+            path, f"not a readable checkpoint (corrupt or truncated?): {_load_failure(error)}"
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(path, f"not an omnipq checkpoint (expected format {FORMAT!r})")
     return payload
+
+
+def _load_failure(error: Exception) -> str:
+    """torch's reason in one line. Its weights-only refusal runs to a page that ends in the
+    advice to load with ``weights_only=False``, which would run the file's pickled code."""
+    text = str(error).strip()
+    if text.startswith("Weights only load failed"):
+        return (
+            "it holds objects other than tensors and plain containers, which a weights-only "
+            "load refuses to unpickle (omnipq never writes such a file)"
+        )
+    first = text.splitlines()[0] if text else type(error).__name__
+    return first if len(first) <= 200 else first[:200] + " ..."
 
 
 def _config_differences(stored: dict, current: dict, prefix: str = "") -> list[str]:
