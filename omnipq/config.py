@@ -496,7 +496,9 @@ def load_job(path: str | Path, overrides: list[str]) -> tuple[JobConfig, dict[st
         }
         return config_from_dict(values), specs
     except ConfigError as error:
-        raise ConfigError(f"{path}: {error}") from None
+        # The bad value may come from the command line rather than the file: name both.
+        where = f"{path} with --set {' '.join(overrides)}" if overrides else str(path)
+        raise ConfigError(f"{where}: {error}") from None
 
 
 def parse_overrides(items: list[str]) -> dict:

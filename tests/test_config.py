@@ -181,6 +181,13 @@ def test_job_file_synthesize_table_errors_name_the_file_and_key(tmp_path):
     path.write_text('[synthesize.val]\ndomain = "arkit"\nnum_scans = "many"\n')
     with pytest.raises(ConfigError, match="synthesize.val.num_scans: expected an integer"):
         load_job(path, [])
+    # A bad value from the command line is named with its --set.
+    path.write_text("[train]\nnum_steps = 5\n")
+    with pytest.raises(
+        ConfigError,
+        match=r"job.toml with --set train.num_steps=abc: train.num_steps: expected an integer",
+    ):
+        load_job(path, ["train.num_steps=abc"])
 
 
 def test_the_command_lines_postprocess_options_are_range_checked():
