@@ -172,6 +172,8 @@ def render_scan(
     fig.suptitle(f"{title}\n{caption}" if title else caption)
     fig.tight_layout()
     out_png = Path(out_png)
+    if not out_png.suffix:  # matplotlib would add .png itself, and the path returned be wrong
+        out_png = out_png.with_suffix(".png")
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png, dpi=90)
     plt.close(fig)

@@ -322,6 +322,10 @@ def test_cli_handlers_synth_then_viz(tmp_path, capsys):
     assert run_viz(bare) == 0
     plain = mpimg.imread(tmp_path / "b.png")
     assert plain.shape == drawn.shape and not np.array_equal(plain, drawn)
+    capsys.readouterr()
+    assert run_viz(argparse.Namespace(**{**vars(bare), "out": str(tmp_path / "c")})) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {tmp_path / 'c.png'}"  # the file written
+    assert (tmp_path / "c.png").is_file()
     # The file `omnipq predict` writes renders too.
     from omnipq.evaluation.predictions import write_predictions
 
