@@ -62,6 +62,20 @@ def _add_postprocess_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="omnipq", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -75,8 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
         "synth", help="generate synthetic rooms with exact wall labels"
     )
     synth.add_argument("--domain", choices=["scannet", "arkit"], required=True)
-    synth.add_argument("--num-scans", type=int, required=True)
-    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--num-scans", type=_positive_int, required=True)
+    synth.add_argument("--seed", type=_non_negative_int, default=0)
     synth.add_argument("--out", required=True, help="output folder or s3://bucket/prefix")
     synth.add_argument(
         "--random-yaw",

@@ -274,6 +274,16 @@ def test_dataset_stats_matches_hand_count(tmp_path):
     assert (stats.walls_min, stats.walls_mean, stats.walls_max) == (3, 4.0, 5)
     assert stats.num_walls == 8
     assert stats.domains == {"arkit": 1, "synthetic-scannet": 2}
+    # omnipq data stats fails on a folder with no readable scan (a wrong path, all bad).
+    from argparse import Namespace
+
+    from omnipq.data.store import run_stats
+
+    assert run_stats(Namespace(folder=str(tmp_path))) == 0
+    only_bad = tmp_path / "bad"
+    only_bad.mkdir()
+    (only_bad / "x.npz").write_bytes(b"junk")
+    assert run_stats(Namespace(folder=str(only_bad))) == 1
 
 
 # ---------------------------------------------------------------- real S3 (moto server)

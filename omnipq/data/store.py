@@ -423,9 +423,11 @@ def dataset_stats(
 
 
 def run_stats(args) -> int:
-    """``omnipq data stats FOLDER``: print the folder's statistics as one JSON object."""
+    """``omnipq data stats FOLDER``: print the folder's statistics as one JSON object.
+
+    Returns 1 when the folder holds no readable scan (a wrong path, or every file bad)."""
     import json
 
     stats = dataset_stats(args.folder, num_threads=4)
     print(json.dumps({"folder": args.folder, **stats.as_dict()}, indent=2))
-    return 0
+    return 0 if stats.num_scans > 0 else 1
