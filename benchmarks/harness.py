@@ -24,6 +24,7 @@ from pathlib import Path
 
 from omnipq.atomic import write_text_atomically
 
+REPOSITORY = Path(__file__).resolve().parents[1]
 # The libraries whose version a result names, when the script has imported them.
 LIBRARIES = ("numpy", "torch", "ray", "open3d", "scipy")
 
@@ -32,9 +33,9 @@ def command() -> str:
     """The command line that ran this script, as it is retyped from the repository root."""
     script = Path(sys.argv[0])
     try:
-        script = script.resolve().relative_to(Path.cwd())
+        script = script.resolve().relative_to(REPOSITORY)
     except ValueError:
-        pass  # run from elsewhere: the path as given still names the script
+        pass  # a script outside the repository: the path as given still names it
     return " ".join([".venv/bin/python", str(script), *sys.argv[1:]])
 
 

@@ -571,6 +571,12 @@ RANGES: tuple[tuple[str, Callable[[float], bool], str], ...] = (
     ("data.num_view_variants", _non_negative, ">= 0 (0: fresh views)"),
     ("data.augment.max_jitter_deg", _non_negative, ">= 0"),
     ("data.augment.scale_min", _positive, "> 0"),
+    ("data.augment.scale_max", _positive, "> 0"),
+    ("loss.positive_radius", _positive, "> 0"),
+    ("loss.negative_radius", _positive, "> 0"),
+    ("loss.score_weight", _non_negative, ">= 0"),
+    ("loss.quality_tolerance", _positive, "> 0"),
+    ("loss.corner_weight", _non_negative, ">= 0"),
     ("optim.lr", _non_negative, ">= 0"),
     ("optim.decoder_lr", _non_negative, ">= 0"),
     ("optim.weight_decay", _non_negative, ">= 0"),
@@ -587,6 +593,11 @@ RANGES: tuple[tuple[str, Callable[[float], bool], str], ...] = (
     ("semi.gmf_min_points", _positive, "> 0"),
     ("semi.gmf_num_size_samples", _positive, "> 0"),
     ("semi.unlabelled_per_batch", _non_negative, ">= 0 (0: the labelled batch size)"),
+    ("semi.gmf_refit_steps", _positive, ">= 1"),
+    ("semi.gmf_reach", _non_negative, ">= 0"),
+    ("semi.support_weight", _non_negative, ">= 0 (0: off)"),
+    ("semi.support_min_coverage", _unit, "in [0, 1]"),
+    ("semi.support_keep_coverage", _unit, "0 (off) or in [support_min_coverage, 1]"),
     ("eval.nms_iou", _unit, "in [0, 1]"),
     ("eval.score_threshold", _unit, "in [0, 1]"),
     ("eval.corner_tolerance", _positive, "> 0"),
@@ -628,6 +639,9 @@ def check_ranges(section, prefix: str = "") -> None:
 
 def _check_ranges(config: JobConfig) -> None:
     check_ranges(config)
+    weights = config.loss.score_class_weights
+    if not all(math.isfinite(w) and w >= 0 for w in weights) or sum(weights) <= 0:
+        raise ConfigError(f"loss.score_class_weights: must be >= 0, not both 0, got {weights}")
     augment = config.data.augment
     if augment.scale_min > augment.scale_max:
         raise ConfigError(
@@ -636,7 +650,7 @@ def _check_ranges(config: JobConfig) -> None:
     points = config.model.num_points
     for level, sa in enumerate(config.model.set_abstraction):
         key = f"model.set_abstraction[{level}]"
-        if sa.num_centers <= 0 or sa.num_neighbors <= 0 or not sa.radius > 0:
+        if sa.num_centers <= 0 or sa.num_neighbors <= 0 or not 0 < sa.radius < math.inf:
             raise ConfigError(f"{key}: num_centers, num_neighbors and radius must be > 0")
         if not sa.mlp or min(sa.mlp) <= 0:
             raise ConfigError(f"{key}: mlp must list at least one width, each > 0")
@@ -665,8 +679,6 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError(
             f"loss.score_target: {config.loss.score_target!r} is not assignment, quality or matched"
         )
-    if config.loss.quality_tolerance <= 0 or config.loss.corner_weight < 0:
-        raise ConfigError("loss.quality_tolerance must be > 0 and loss.corner_weight >= 0")
     if config.loss.negative_radius < config.loss.positive_radius:
         raise ConfigError("loss.negative_radius must be at least loss.positive_radius")
     if config.semi.gmf_size_rule not in ("quantile", "extent"):
@@ -681,14 +693,8 @@ def validate_config(config: JobConfig) -> None:
         raise ConfigError("semi.gmf_max_label_age must be >= 0 (0: no limit)")
     if config.semi.gmf_delivery_lag < 0:
         raise ConfigError("semi.gmf_delivery_lag must be >= 0 (0: as each refit is back)")
-    if config.semi.gmf_refit_steps < 1 or config.semi.gmf_reach < 0:
-        raise ConfigError("semi.gmf_refit_steps must be >= 1 and semi.gmf_reach >= 0")
     if config.semi.method == "support" and config.semi.support_weight <= 0:
         raise ConfigError("semi.method = 'support' needs semi.support_weight > 0")
-    if config.semi.support_weight < 0 or not 0 <= config.semi.support_min_coverage <= 1:
-        raise ConfigError(
-            "semi.support_weight must be >= 0 and semi.support_min_coverage in [0, 1]"
-        )
     keep = config.semi.support_keep_coverage
     if keep != 0 and not config.semi.support_min_coverage <= keep <= 1:
         raise ConfigError(

@@ -51,6 +51,7 @@ def test_round_trip_is_exact(tmp_path):
     config = tiny_config("qmt")
     state = build_train_state(config, "cpu")
     _perturb(state)
+    state.skipped_in_a_row = 3  # inside a stretch of NaN gradients
     random.seed(123)
     np.random.seed(456)  # noqa: NPY002  (the legacy global generator is what is saved)
     torch.manual_seed(789)
@@ -63,6 +64,7 @@ def test_round_trip_is_exact(tmp_path):
     extra = load_checkpoint(path, other)
     assert extra == {"data_step": 7, "note": "x"}
     assert other.step == state.step == 1
+    assert other.skipped_in_a_row == 3
     _assert_state_dicts_equal(state.student.state_dict(), other.student.state_dict())
     _assert_state_dicts_equal(state.teacher.state_dict(), other.teacher.state_dict())
     assert other.scheduler.state_dict() == state.scheduler.state_dict()

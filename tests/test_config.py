@@ -76,6 +76,11 @@ def test_wrong_type_is_an_error_naming_the_key():
         ("data", "max_val_scans", -1, "data.max_val_scans"),
         ("data", "presample_points", -100, "data.presample_points"),
         ("ray", "num_workers", 0, "ray.num_workers: must be > 0"),
+        ("loss", "positive_radius", float("nan"), "loss.positive_radius: must be > 0, got nan"),
+        ("loss", "score_weight", -1.0, "loss.score_weight: must be >= 0"),
+        ("loss", "score_class_weights", [-1.0, 0.5], "loss.score_class_weights"),
+        ("semi", "support_weight", float("nan"), "semi.support_weight"),
+        ("semi", "gmf_reach", float("nan"), "semi.gmf_reach"),
     ],
 )
 def test_a_value_out_of_its_range_is_an_error_naming_the_key(table, key, value, message):

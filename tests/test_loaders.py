@@ -448,6 +448,12 @@ def test_a_truncated_ply_is_refused_not_filled_in(tmp_path):
     (tmp_path / "noheader.ply").write_text("ply\nformat ascii 1.0\nelement vertex 5\n")
     with pytest.raises(ScanError, match="no end_header"):
         load_point_cloud(tmp_path / "noheader.ply")
+    # A malformed header line is a bad file, not a crash of the folder's run.
+    (tmp_path / "odd.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty\nend_header\n"
+    )
+    with pytest.raises(ScanError, match="odd.ply"):
+        load_point_cloud(tmp_path / "odd.ply")
 
 
 def test_convert_keeps_a_scan_already_in_the_output_unless_told_to_overwrite(tmp_path):

@@ -335,6 +335,10 @@ def test_pool_bigger_than_object_store_streams(big_pool, tmp_path):
             "bad_npy.npz",
             "bad_truncated.npz",
         ]
+        assert summary.diverged == ""
+        # A worker group that stops on NaN gradients leaves its reason for the driver.
+        ray.get(ledger.record_divergence.remote("step 12: the gradients were NaN"))
+        assert ray.get(ledger.summary.remote()).diverged == "step 12: the gradients were NaN"
     finally:
         ray.shutdown()
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import replace
 
@@ -173,7 +174,8 @@ def test_a_step_with_nan_gradients_changes_no_weight_and_a_run_of_them_stops():
             p.detach().clone() for p in [*state.student.parameters(), *state.teacher.parameters()]
         ]
 
-    before, moments = weights(), {k: v for k, v in state.optimizer.state_dict()["state"].items()}
+    # A deep copy: state_dict() hands back the live moment tensors AdamW updates in place.
+    before, moments = weights(), copy.deepcopy(state.optimizer.state_dict()["state"])
     lr_before = state.scheduler.get_last_lr()
     metrics = train_step(state, next(stream), config, None, None, step_generator(0, 1))
     assert metrics.update_skipped and not math.isfinite(metrics.grad_norm)

@@ -72,6 +72,20 @@ def _check_ply_complete(path: Path) -> None:
     first, scalar properties); any other passes to open3d as it is.
     """
     source = str(path)
+    try:
+        held, declared = _ply_vertices(path)
+    except OSError as error:
+        raise ScanError(source, f"cannot read ({error.strerror or error})") from None
+    if held < declared:
+        raise ScanError(
+            source, f"truncated PLY: its header declares {declared} vertices, the file holds {held}"
+        )
+
+
+def _ply_vertices(path: Path) -> tuple[int, int]:
+    """(vertices the body holds, vertices the header declares) of a PLY, counted as far as
+    needed; (0, 0) for a layout :func:`_check_ply_complete` leaves to open3d."""
+    source = str(path)
     with open(path, "rb") as f:
         if f.readline().strip() != b"ply":
             raise ScanError(source, "not a PLY file (no 'ply' magic line)")
@@ -87,12 +101,13 @@ def _check_ply_complete(path: Path) -> None:
             elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
                 elements.append((words[1], int(words[2]), []))
             elif words[0] == "property" and elements:
-                size = None if words[1] == "list" else PLY_TYPE_SIZES.get(words[1])
+                kind = words[1] if len(words) > 1 else "?"
+                size = None if kind == "list" else PLY_TYPE_SIZES.get(kind)
                 elements[-1][2].append(size)
         else:
             raise ScanError(source, "PLY header has no end_header line")
         if not elements or elements[0][0] != "vertex" or None in elements[0][2]:
-            return
+            return 0, 0
         _, declared, sizes = elements[0]
         if fmt == "ascii":
             held = 0
@@ -100,13 +115,9 @@ def _check_ply_complete(path: Path) -> None:
                 if line.strip():
                     held += 1
                     if held >= declared:
-                        return
-        else:
-            held = (path.stat().st_size - f.tell()) // max(1, sum(sizes))
-    if held < declared:
-        raise ScanError(
-            source, f"truncated PLY: its header declares {declared} vertices, the file holds {held}"
-        )
+                        break
+            return held, declared
+        return (path.stat().st_size - f.tell()) // max(1, sum(sizes)), declared
 
 
 def load_point_cloud(

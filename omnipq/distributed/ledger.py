@@ -48,6 +48,7 @@ class LedgerSummary:
         workers: every worker that registered.
         data_starts: every :class:`DataStart` of a worker group's datasets (built at the
             first start and at each restart).
+        diverged: why the training stopped on NaN gradients (``DivergedError``), or "".
     """
 
     bad_files: tuple[tuple[str, str], ...] = ()
@@ -57,6 +58,7 @@ class LedgerSummary:
     max_step: int = 0
     workers: tuple[WorkerInfo, ...] = field(default_factory=tuple)
     data_starts: tuple[DataStart, ...] = ()
+    diverged: str = ""
 
     @property
     def num_bad_files(self) -> int:
@@ -85,6 +87,10 @@ class RunLedger:
         self._max_step = 0
         self._workers: list[WorkerInfo] = []
         self._data_starts: list[DataStart] = []
+        self._diverged = ""
+
+    def record_divergence(self, message: str) -> None:
+        self._diverged = message
 
     def record_bad(self, path: str, error: str) -> None:
         self._bad.setdefault(path, error)
@@ -121,4 +127,5 @@ class RunLedger:
             max_step=self._max_step,
             workers=tuple(self._workers),
             data_starts=tuple(self._data_starts),
+            diverged=self._diverged,
         )

@@ -81,6 +81,7 @@ class RankTotals:
     pseudo_labels_requested: int = 0
     pseudo_labels_accepted: int = 0
     pseudo_labels_missed: int = 0
+    skipped_updates: int = 0  # steps whose NaN or inf gradients took no update
     data_wait_s: float = 0.0
     step_s: float = 0.0
     gmf: dict = field(default_factory=dict)
@@ -94,6 +95,7 @@ class RankTotals:
             "pseudo_labels_requested",
             "pseudo_labels_accepted",
             "pseudo_labels_missed",
+            "skipped_updates",
             "data_wait_s",
             "step_s",
         ):
@@ -271,7 +273,7 @@ def train_worker(loop_config: dict) -> None:
         seed_everything,
         step_generator,
     )
-    from omnipq.training.step import train_step
+    from omnipq.training.step import DivergedError, train_step
 
     config: JobConfig = loop_config["job"]
     ledger = loop_config["ledger"]
@@ -409,7 +411,15 @@ def train_worker(loop_config: dict) -> None:
             inputs = step_inputs_from_views(views_l, views_u, with_teacher=with_unlabelled)
             started = time.perf_counter()
             rng = step_generator(config.train.seed + RANK_SEED_STRIDE * rank, state.step)
-            last_metrics = train_step(state, inputs, config, refiner, bank, rng)
+            try:
+                last_metrics = train_step(state, inputs, config, refiner, bank, rng)
+            except DivergedError as error:
+                # Every rank stops at this step (the averaged gradients are NaN on all of
+                # them). A retry from the last checkpoint would diverge again, so the worker
+                # group ends normally and the driver raises the ledger's message.
+                if is_rank0:
+                    ray.get(ledger.record_divergence.remote(str(error)))
+                return
             if state.teacher is not None:
                 synchronize_teacher_buffers(state.teacher)
             finished = time.perf_counter()
@@ -422,6 +432,7 @@ def train_worker(loop_config: dict) -> None:
             totals.pseudo_labels_requested += last_metrics.pseudo_labels_requested
             totals.pseudo_labels_accepted += last_metrics.pseudo_labels_accepted
             totals.pseudo_labels_missed += last_metrics.pseudo_labels_missed
+            totals.skipped_updates += last_metrics.update_skipped
             totals.data_wait_s += started - waited
             totals.step_s += finished - started
             if is_rank0:
@@ -665,6 +676,11 @@ def run_training(
     seconds = time.perf_counter() - started
     metrics = dict(result.metrics or {})
     ledger_summary = ray.get(ledger.summary.remote())
+    if ledger_summary.diverged:
+        from omnipq.training.step import DivergedError
+
+        ray.kill(ledger)
+        raise DivergedError(ledger_summary.diverged)
     checkpoint = result.checkpoint
     eval_result = {}
     if evaluate and checkpoint:

@@ -37,6 +37,7 @@ def save_checkpoint(path: str | Path, state: TrainState, extra: dict | None = No
     payload = {
         "format": FORMAT,
         "step": int(state.step),
+        "skipped_in_a_row": int(state.skipped_in_a_row),
         "student": state.student_module.state_dict(),
         "teacher": None if state.teacher is None else state.teacher.state_dict(),
         "optimizer": state.optimizer.state_dict(),
@@ -151,6 +152,9 @@ def load_checkpoint(path: str | Path, state: TrainState) -> dict:
     except (ValueError, KeyError, RuntimeError) as error:
         raise CheckpointError(path, f"optimizer state does not fit: {error}") from None
     state.step = int(payload["step"])
+    # A restart inside a stretch of NaN gradients keeps counting towards the stop
+    # (checkpoints written before the count was kept hold none).
+    state.skipped_in_a_row = int(payload.get("skipped_in_a_row", 0))
     restore_rng_state(payload["rng"])
     return dict(payload.get("extra", {}))
 

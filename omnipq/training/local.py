@@ -220,11 +220,14 @@ def train_local(
             dropped,
         )
     else:
-        if metrics_path.exists():
-            metrics_path.unlink()
-        if train.init_checkpoint:
+        if train.init_checkpoint:  # read before the run's own checkpoint may go below
             initialize_from_checkpoint(train.init_checkpoint, state)
             log.info("initialised from %s", train.init_checkpoint)
+        # A new run (or --overwrite): the old log and checkpoint go together, so a crash
+        # before the first checkpoint cannot leave a later --resume the old run without
+        # its log.
+        metrics_path.unlink(missing_ok=True)
+        checkpoint_path.unlink(missing_ok=True)
     stream = StepInputStream.from_config(data, config, start_step=state.step)
 
     stop_at = train.num_steps

@@ -35,8 +35,8 @@ class TrainState:
         step: optimizer steps taken so far.
         config: the job the state was built from (stored in checkpoints).
         skipped_in_a_row: the latest steps whose gradients were not finite, so their update
-            was skipped (``train_step``); not checkpointed: it only decides when a run that
-            keeps diverging stops.
+            was skipped (``train_step``); checkpointed, so a restart in such a stretch stops
+            where the uninterrupted run would.
     """
 
     student: nn.Module
