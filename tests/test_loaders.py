@@ -470,10 +470,11 @@ def test_convert_keeps_a_scan_already_in_the_output_unless_told_to_overwrite(tmp
     np.save(src / "hall.npy", rng.normal(size=(60, 3)).astype(np.float32))
     report = convert_scans("pointcloud", src, str(out))
     assert [Path(p).name for p in report.written] == ["hall.npz"]
-    ((source, reason),) = report.skipped
-    assert source == str(src / "room.npy") and "room.npz: already exists" in reason
+    assert [Path(p).name for p in report.kept] == ["room.npz"] and not report.skipped
     kept = read_scan(str(out / "room.npz"))
     np.testing.assert_array_equal(kept.walls, walls)  # the labelled scan is whole
+    # Run again over its own output: everything is kept, and that is a success.
+    assert run_convert(_args(format="pointcloud", input=str(src), out=str(out))) == 0
     # --overwrite replaces it with the conversion.
     assert (
         run_convert(_args(format="pointcloud", input=str(src), out=str(out), overwrite=True)) == 0

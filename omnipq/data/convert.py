@@ -28,7 +28,7 @@ from omnipq.data.pointcloud import POINT_CLOUD_SUFFIXES, load_point_cloud
 from omnipq.data.preprocess import ensure_normals
 from omnipq.data.scan import Scan, ScanError, validate_scan
 from omnipq.data.scannet import load_labelled_votenet_scan, load_votenet_scan, scan_ids_in_folder
-from omnipq.data.store import write_scan
+from omnipq.data.store import ScanExistsError, write_scan
 
 log = logging.getLogger(__name__)
 
@@ -43,16 +43,19 @@ class ConvertReport:
         written: paths of the written ``.npz`` files.
         num_unlabelled: how many of them carry no walls.
         skipped: ``(source, reason)`` of every input that was not converted.
+        kept: paths of the scans already in the output, left as they were (no
+            ``overwrite``): a conversion run again over its own output keeps them.
     """
 
     written: list[str] = field(default_factory=list)
     num_unlabelled: int = 0
     skipped: list[tuple[str, str]] = field(default_factory=list)
+    kept: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         return (
             f"converted {len(self.written)} scans ({self.num_unlabelled} unlabelled), "
-            f"skipped {len(self.skipped)}"
+            f"kept {len(self.kept)} already there, skipped {len(self.skipped)}"
         )
 
 
@@ -153,6 +156,11 @@ def convert_scans(
             if normals:
                 scan = validate_scan(ensure_normals(scan))
             report.written.append(write_scan(scan, out, overwrite=overwrite))
+        except ScanExistsError as error:
+            log.info("keeping %s (it is already there; --overwrite replaces it)", error.source)
+            report.kept.append(error.source)
+            written_from[scan.scan_id.casefold()] = (scan.scan_id, source)
+            continue
         except Exception as error:  # noqa: BLE001 - one bad input never ends a conversion
             log.warning("skipping %s: %s", source, error)
             report.skipped.append((source, str(error)))
@@ -166,7 +174,7 @@ def run_convert(args: argparse.Namespace) -> int:
     """``omnipq data convert --format F --input PATH --out DIR [--annotations DIR] [--normals]
     [--overwrite]``.
 
-    Returns 0 when at least one scan was written, 1 otherwise.
+    Returns 0 when at least one scan was written or was already there, 1 otherwise.
     """
     report = convert_scans(
         args.format,
@@ -179,4 +187,4 @@ def run_convert(args: argparse.Namespace) -> int:
     print(f"{report.summary()} -> {args.out}")
     for source, reason in report.skipped:
         print(f"  skipped {source}: {reason}")
-    return 0 if report.written else 1
+    return 0 if report.written or report.kept else 1

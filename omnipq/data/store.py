@@ -207,6 +207,10 @@ def read_scan(
     return decode_scan(data, source)
 
 
+class ScanExistsError(ScanError):
+    """``write_scan(overwrite=False)`` found the scan's file already there."""
+
+
 def write_scan(
     scan: Scan,
     folder: str,
@@ -225,7 +229,7 @@ def write_scan(
     path = posixpath.join(inner_folder, scan.scan_id + SCAN_SUFFIX)
     _check_scan_id(scan.scan_id, _display_path(fs, path))
     if not overwrite and fs.exists(path):
-        raise ScanError(_display_path(fs, path), "already exists (--overwrite replaces it)")
+        raise ScanExistsError(_display_path(fs, path), "already exists (--overwrite replaces it)")
     data = encode_scan(scan)
     if _is_local(fs):
         write_atomically(path, lambda out: out.write(data))
