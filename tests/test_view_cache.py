@@ -49,10 +49,8 @@ def test_disk_cache_is_reused_and_equals_fresh_fps(tmp_path):
     )
 
 
-def test_student_and_teacher_views_differ_with_cache(tmp_path):
-    labelled = [_scan(f"l{i}") for i in range(3)]
-    unlabelled = [_scan(f"u{i}", labelled=False) for i in range(3)]
-    stream = StepInputStream(
+def _teacher_stream(labelled, unlabelled, folder) -> StepInputStream:
+    return StepInputStream(
         labelled,
         unlabelled,
         num_points=256,
@@ -61,8 +59,14 @@ def test_student_and_teacher_views_differ_with_cache(tmp_path):
         with_teacher_view=True,
         seed=0,
         prefetch=False,
-        view_cache=ViewCache(4, 256, 0, str(tmp_path)),
+        view_cache=ViewCache(4, 256, 0, str(folder)),
     )
+
+
+def test_student_and_teacher_views_differ_with_cache(tmp_path):
+    labelled = [_scan(f"l{i}") for i in range(3)]
+    unlabelled = [_scan(f"u{i}", labelled=False) for i in range(3)]
+    stream = _teacher_stream(labelled, unlabelled, tmp_path)
     inputs = stream.batch_at(0)
     assert inputs.student_view.scan_ids == inputs.teacher_view.scan_ids
     for b in range(inputs.student_view.size):
@@ -71,17 +75,7 @@ def test_student_and_teacher_views_differ_with_cache(tmp_path):
         )
     # a pure function of the step: a fresh stream with an empty cache, asked for its steps in
     # another order, gives step 3 the same inputs
-    fresh = StepInputStream(
-        labelled,
-        unlabelled,
-        num_points=256,
-        batch_size=2,
-        num_unlabelled=2,
-        with_teacher_view=True,
-        seed=0,
-        prefetch=False,
-        view_cache=ViewCache(4, 256, 0, str(tmp_path / "fresh")),
-    )
+    fresh = _teacher_stream(labelled, unlabelled, tmp_path / "fresh")
     for step in (5, 1, 0):
         fresh.batch_at(step)
     again = fresh.batch_at(3)
