@@ -96,7 +96,15 @@ def main() -> int:
         config = load_config(args.config, parse_overrides(args.set))
         run_dir = Path(config.run.out_dir) / config.run.name
         # A fresh training each time the benchmark runs (the run folder may hold the last one).
-        train = [sys.executable, "-m", "omnipq.cli", "train", "--config", args.config, "--overwrite"]
+        train = [
+            sys.executable,
+            "-m",
+            "omnipq.cli",
+            "train",
+            "--config",
+            args.config,
+            "--overwrite",
+        ]
         for item in args.set:
             train += ["--set", item]
         subprocess.run(train, check=True, cwd=REPO)
