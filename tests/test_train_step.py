@@ -593,6 +593,53 @@ def test_ddp_wrapped_student(tmp_path):
         dist.destroy_process_group()
 
 
+def _two_rank_nan_step(rank: int, folder: str, results) -> None:
+    """One rank of a gloo group of two: a step in which only rank 1's backward gives NaN."""
+    import torch.distributed as dist
+    from torch.nn.parallel import DistributedDataParallel
+
+    dist.init_process_group("gloo", init_method=f"file://{folder}/pg", rank=rank, world_size=2)
+    try:
+        torch.manual_seed(3)
+        config = tiny_config("qmt")
+        state = build_train_state(config, "cpu")
+        state.student = DistributedDataParallel(state.student)
+        stream = stream_for(config, *rooms(seed=rank))
+        train_step(state, next(stream), config, None, None, step_generator(rank, 0))
+        before = [p.detach().clone() for p in state.student.parameters()]
+        if rank == 1:
+            poisoned = next(p for p in state.student.parameters() if p.requires_grad)
+            poisoned.register_hook(lambda grad: grad * float("nan"))
+        metrics = train_step(state, next(stream), config, None, None, step_generator(rank, 1))
+        unchanged = all(
+            torch.equal(a, b) for a, b in zip(before, state.student.parameters(), strict=True)
+        )
+        results.put((rank, metrics.update_skipped, unchanged, state.step))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_under_ddp_a_nan_on_one_rank_skips_the_step_on_every_rank(tmp_path):
+    # The averaged gradients carry one rank's NaN to all: every rank skips the same step, so
+    # the replicas stay equal and none waits in a collective the others left.
+    import torch.multiprocessing as mp
+
+    context = mp.get_context("spawn")
+    results = context.Queue()
+    workers = [
+        context.Process(target=_two_rank_nan_step, args=(rank, str(tmp_path), results))
+        for rank in range(2)
+    ]
+    for worker in workers:
+        worker.start()
+    outcome = sorted(results.get(timeout=240) for _ in workers)
+    for worker in workers:
+        worker.join(timeout=60)
+        assert worker.exitcode == 0
+    assert outcome == [(0, True, True, 2), (1, True, True, 2)]
+
+
 def test_collated_unlabelled_scans_have_no_walls():
     labelled, unlabelled = rooms()
     config = tiny_config("qmt")
