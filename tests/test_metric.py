@@ -366,6 +366,8 @@ def test_predictions_round_trip(tmp_path):
         ('{"scans": [{"walls": []}]}', "scan_id"),
         ('{"scans": [{"scan_id": "a", "walls": [[1,2,3,4,5,6,7,8]]}]}', "9 numbers"),
         ('{"scans": [{"scan_id": "a", "walls": [[1,2,3,4,5,6,7,8,NaN]]}]}', "NaN"),
+        ('{"scans": [{"scan_id": "a", "walls": [[1,2,3,1,0,0,-2,2,0.9]]}]}', "w=-2, h=2"),
+        ('{"scans": [{"scan_id": "a", "walls": [[1,2,3,1,0,0,2,-0.5,0.9]]}]}', "must be >= 0"),
         ('{"scans": [{"scan_id": "a", "walls": []}, {"scan_id": "a", "walls": []}]}', "twice"),
     ],
 )

@@ -76,6 +76,12 @@ def predictions_from_json(document, source: str) -> dict[str, np.ndarray]:
                 )
             if not all(math.isfinite(v) for v in row):
                 raise PredictionsError(source, f"{where} ({scan_id}) wall {row_index} has NaN/inf")
+            if row[6] < 0 or row[7] < 0:  # a width or height, as the protocol's boxes read it
+                raise PredictionsError(
+                    source,
+                    f"{where} ({scan_id}) wall {row_index} has size w={row[6]}, h={row[7]}; "
+                    "both must be >= 0",
+                )
         out[scan_id] = np.asarray(walls, dtype=np.float64).reshape(-1, PRED_DIM)
     return out
 
