@@ -456,6 +456,25 @@ def test_a_truncated_ply_is_refused_not_filled_in(tmp_path):
         load_point_cloud(tmp_path / "odd.ply")
 
 
+def test_a_text_cloud_with_lines_open3d_cannot_read_is_refused(tmp_path):
+    # open3d skips such lines without a word: the scan would silently lose them.
+    (tmp_path / "damaged.xyz").write_text("1 2 3\n4 5\nfoo bar baz\n")
+    with pytest.raises(ScanError, match="damaged.xyz: 2 of its 3 lines are not points"):
+        load_point_cloud(tmp_path / "damaged.xyz")
+    (tmp_path / "blank_lines.xyz").write_text("1 2 3\n4 5 6\n\n7 8 9\n")
+    assert load_point_cloud(tmp_path / "blank_lines.xyz").num_points == 3
+    # The text formats as open3d writes them read back whole (.pts after its count line).
+    points = np.random.default_rng(6).uniform(0, 3, size=(50, 3)).astype(np.float32)
+    normals = np.tile(np.array([[0.0, 0.0, 1.0]], np.float32), (50, 1))
+    colors = np.full((50, 3), 100, np.uint8)
+    for suffix in (".xyz", ".xyzn", ".xyzrgb", ".pts"):
+        cloud = Scan("x", points, normals=normals, colors=colors)
+        write_point_cloud(cloud, tmp_path / f"cloud{suffix}")
+        np.testing.assert_allclose(
+            load_point_cloud(tmp_path / f"cloud{suffix}").points, points, atol=1e-4
+        )
+
+
 def test_convert_keeps_a_scan_already_in_the_output_unless_told_to_overwrite(tmp_path):
     from omnipq.data.store import write_scan
 

@@ -63,6 +63,25 @@ PLY_TYPE_SIZES = {
 }
 
 
+# The open3d formats that are text, one point a line (.pts after a count line). open3d skips
+# a line it cannot parse without a word, so a damaged file would become a smaller scan.
+TEXT_SUFFIXES = (".xyz", ".xyzn", ".xyzrgb", ".pts")
+
+
+def _check_text_rows(path: Path, num_points: int) -> None:
+    """Refuse a text point cloud of which open3d read fewer points than it has data lines."""
+    try:
+        with open(path, "rb") as f:
+            rows = sum(1 for line in f if line.strip())
+    except OSError as error:
+        raise ScanError(str(path), f"cannot read ({error.strerror or error})") from None
+    rows -= path.suffix.lower() == ".pts"  # its first line is the point count
+    if num_points < rows:
+        raise ScanError(
+            str(path), f"{rows - num_points} of its {rows} lines are not points open3d can read"
+        )
+
+
 def _check_ply_complete(path: Path) -> None:
     """Refuse a PLY whose body holds fewer vertices than its header declares.
 
@@ -142,6 +161,8 @@ def load_point_cloud(
         if not cloud.has_points():
             raise ScanError(source, "open3d read no points (empty or unreadable file)")
         points = np.asarray(cloud.points, dtype=np.float32)
+        if suffix in TEXT_SUFFIXES:
+            _check_text_rows(path, len(points))
         if cloud.has_colors():
             # open3d stores colours as float in [0, 1].
             colors = np.round(np.asarray(cloud.colors) * 255.0).clip(0, 255).astype(np.uint8)
