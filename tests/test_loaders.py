@@ -461,7 +461,7 @@ def test_a_text_cloud_with_lines_open3d_cannot_read_is_refused(tmp_path):
     (tmp_path / "damaged.xyz").write_text("1 2 3\n4 5\nfoo bar baz\n")
     with pytest.raises(ScanError, match="damaged.xyz: 2 of its 3 lines are not points"):
         load_point_cloud(tmp_path / "damaged.xyz")
-    (tmp_path / "blank_lines.xyz").write_text("1 2 3\n4 5 6\n\n7 8 9\n")
+    (tmp_path / "blank_lines.xyz").write_text("# scan 7\n1 2 3\n4 5 6\n\n7 8 9\n")
     assert load_point_cloud(tmp_path / "blank_lines.xyz").num_points == 3
     # The text formats as open3d writes them read back whole (.pts after its count line).
     points = np.random.default_rng(6).uniform(0, 3, size=(50, 3)).astype(np.float32)

@@ -69,10 +69,11 @@ TEXT_SUFFIXES = (".xyz", ".xyzn", ".xyzrgb", ".pts")
 
 
 def _check_text_rows(path: Path, num_points: int) -> None:
-    """Refuse a text point cloud of which open3d read fewer points than it has data lines."""
+    """Refuse a text point cloud of which open3d read fewer points than it has data lines
+    (blank lines and ``#`` comments are not data)."""
     try:
         with open(path, "rb") as f:
-            rows = sum(1 for line in f if line.strip())
+            rows = sum(1 for line in f if line.strip() and not line.lstrip().startswith(b"#"))
     except OSError as error:
         raise ScanError(str(path), f"cannot read ({error.strerror or error})") from None
     rows -= path.suffix.lower() == ".pts"  # its first line is the point count
