@@ -125,6 +125,40 @@ def test_two_node_fit_teacher_identical_and_resume(two_nodes, workdir):
     assert {(start.step, start.skip) for start in resumed.ledger.data_starts} == {(6, 0)}
 
 
+def test_diverged_run_raises_its_reason_once_and_is_not_retried(two_nodes, workdir):
+    from omnipq.distributed.trainer import run_training
+    from omnipq.training.step import MAX_SKIPPED_STEPS_IN_A_ROW, DivergedError
+
+    # A learning rate of 1e30 without clipping: step 0's update throws the weights to
+    # ~1e30, every later forward overflows, and each rank's averaged gradient is NaN. The
+    # teacher's NaN quads also reach GMF's actor pool, which must not stop the run first.
+    steps = 3 * MAX_SKIPPED_STEPS_IN_A_ROW
+    config = smoke_config(
+        workdir,
+        "diverged",
+        "optim.lr=1e30",
+        "optim.decoder_lr=1e30",
+        "optim.grad_clip=0.0",
+        f"train.num_steps={steps}",
+        "ray.max_failures=2",
+    )
+    with pytest.raises(
+        DivergedError, match=rf"{MAX_SKIPPED_STEPS_IN_A_ROW} steps in a row"
+    ) as raised:
+        run_training(config, evaluate=True)
+    # The driver's own error, not Train's wrapper of a failed worker group: the workers
+    # ended normally, so the run was not retried from a checkpoint (max_failures allows 2).
+    assert type(raised.value) is DivergedError
+    rows = [
+        json.loads(line)
+        for path in (Path(config.run.out_dir) / "ray" / config.run.name).rglob("metrics.jsonl")
+        for line in path.read_text().splitlines()
+    ]
+    # Checkpoints were reported while the steps were skipped, and none after the stop.
+    assert rows and max(row["step"] for row in rows) <= MAX_SKIPPED_STEPS_IN_A_ROW + 1
+    assert any(not np.isfinite(row["loss"]) for row in rows)
+
+
 # QMT + GMF jobs that repeat bit for bit: refits run in the step (sync), or on the actor
 # pool, each handed over two steps after its request (scheduled; the pool's finish in any
 # order, so without the schedule the step a label is first used at depends on timing).
