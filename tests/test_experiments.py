@@ -16,6 +16,7 @@ from omnipq.experiments import (
     ensure_datasets,
     grid_cells,
     load_grid,
+    load_results,
     markdown_tables,
     paired_differences,
     selected_cells,
@@ -200,6 +201,21 @@ def test_a_table_cell_is_the_median_over_seeds_and_half_their_range():
         spec,
     )
     assert "| 10 % | 30.0 ± 25.0 (n=3) |" in markdown_tables(table, spec)
+
+
+def test_cells_are_read_in_seed_order_and_their_lists_follow_it(tmp_path):
+    # Twelve seeds: by name alone s10 and s11 would come between s1 and s2.
+    spec = load_grid(ROOT / "benchmarks/grids/paper.toml")
+    for seed in (11, 2, 0, 10, 1):
+        folder = tmp_path / f"semi-supervised-p0.1-s{seed}"
+        folder.mkdir()
+        result = cell_result("semi", "supervised", 0.1, seed, seed / 100)
+        (folder / "result.json").write_text(json.dumps(result))
+    results = load_results(tmp_path)
+    assert [r["seed"] for r in results] == [0, 1, 2, 10, 11]
+    assert summarize(results, spec)["fractions"]["0.1"]["baseline"] == [
+        seed / 100 for seed in (0, 1, 2, 10, 11)
+    ]
 
 
 def test_summary_groups_f1_by_row_and_method():

@@ -15,15 +15,23 @@ from omnipq.experiments.grid import MATCHED_CONTROLS, STUDENT_EVAL, GridSpec
 
 
 def load_results(out: Path) -> list[dict]:
-    """Every finished cell's ``result.json``, with ``student_eval`` added where stored."""
+    """Every finished cell's ``result.json``, with ``student_eval`` added where stored; in the
+    order of the cells' names with their seeds as numbers (s2 before s10), so that every
+    "F1 per seed" list of the summary runs in seed order."""
     results = []
-    for path in sorted(out.glob("*/result.json")):
+    for path in sorted(out.glob("*/result.json"), key=lambda p: _name_order(p.parent.name)):
         result = json.loads(path.read_text())
         student = path.parent / STUDENT_EVAL
         if student.exists():
             result["student_eval"] = json.loads(student.read_text())
         results.append(result)
     return results
+
+
+def _name_order(name: str) -> tuple[str, int]:
+    """A cell's name (``semi-qmt-p0.1-s10``) as (its name without the seed, the seed)."""
+    stem, _, seed = name.rpartition("-s")
+    return (stem, int(seed)) if seed.isdigit() else (name, -1)
 
 
 def final_f1(result: dict, key: str = "f1") -> float:
@@ -147,7 +155,9 @@ def paired_differences(
             if method in ("baseline", "labelled_only", reference):
                 continue
             diffs = [
-                (seed, f1 - base[seed]) for seed, f1 in sorted(per_seed.items()) if seed in base
+                (seed, f1 - base[seed])
+                for seed, f1 in sorted(per_seed.items(), key=lambda item: int(item[0]))
+                if seed in base
             ]
             if diffs:
                 out.append((key, method, diffs))
