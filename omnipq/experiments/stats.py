@@ -33,8 +33,9 @@ TIE_TOLERANCE = 1e-9
 # Relabellings enumerated at most; a design with more is an error, not a silent sample.
 # They are streamed in blocks of about CHUNK; what is held beside a block is each stratum's
 # choices (the largest one's a chunk at a time) and, for the bound, the K = (1 - level) R
-# smallest shifts (80 MB at the cap and level 0.95), so the cap bounds mostly the time.
-MAX_RELABELLINGS = 200_000_000
+# smallest shifts (120 MB at the cap and level 0.95), so the cap bounds mostly the time:
+# 13 runs against 18 unpaired are 206 million, a few minutes of one core.
+MAX_RELABELLINGS = 300_000_000
 CHUNK = 1 << 20
 
 
