@@ -10,7 +10,10 @@ near -1), and the unpaired comparison is the honest one.
 Reads the scores ``benchmarks/view_f1.py --save`` wrote (the protocol's view, F1 in %) and
 prints, per method, over the seeds both have: the means and sample s.d. of the two, the
 correlation of the method's score with the baseline's, and of the paired difference with
-the baseline's score.
+the baseline's score. A second table groups the same runs by the machine that trained them
+(the CPU and its vector unit, from each cell's ``result.json``): one 2000-step run is a
+draw, and a run on another CPU is another draw, so a machine whose runs all land on one side
+of the others' mean is worth a look.
 
     .venv/bin/python benchmarks/seed_pairing.py --report benchmarks/results/seed_pairing.md
 """
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import os
 import platform
 from pathlib import Path
@@ -33,6 +37,26 @@ COMMAND = ".venv/bin/python benchmarks/seed_pairing.py --report benchmarks/resul
 def protocol_scores(path: Path, key: str) -> dict[int, float]:
     """seed -> F1 % on the protocol's view (view 0) of the runs under ``key``."""
     return {s.seed: s.f1[0] for s in load_scores(path) if s.key == key}
+
+
+def machine_of(key: str, seed: int) -> str:
+    """The CPU that trained the run of ``key`` (``grid/cell-without-seed:weights``) and seed."""
+    grid, cell = key.split(":")[0].split("/")
+    result = json.loads((RESULTS / grid / "cells" / f"{cell}-s{seed}" / "result.json").read_text())
+    environment = result["environment"]
+    return f"{environment['cpu']} {environment.get('cpu_capability', '')}".strip()
+
+
+def machine_rows(key: str, scores: dict[int, float]) -> list[str]:
+    """``| key | machine | seeds | mean F1 |`` for each machine that trained runs of ``key``."""
+    by_machine: dict[str, list[int]] = {}
+    for seed in sorted(scores):
+        by_machine.setdefault(machine_of(key, seed), []).append(seed)
+    return [
+        f"| `{key}` | {machine} | {', '.join(map(str, seeds))} | "
+        f"{np.mean([scores[s] for s in seeds]):.1f} |"
+        for machine, seeds in sorted(by_machine.items())
+    ]
 
 
 def pairing_row(method: dict[int, float], baseline: dict[int, float]) -> str:
@@ -76,6 +100,10 @@ def main() -> None:
         if len(set(method) & set(baseline)) < 3:
             raise SystemExit(f"{scores}: {key} shares fewer than 3 seeds with the baseline")
         lines.append(f"| `{key}` {pairing_row(method, baseline)}")
+    lines += ["", "The same runs by the machine that trained them:", ""]
+    lines += ["| runs | machine | seeds | mean F1 % |", "|---|---|---|---|"]
+    for key in [args.baseline, *methods]:
+        lines += machine_rows(key, protocol_scores(scores, key))
     print("\n".join(lines))
     if args.report:
         header = [
