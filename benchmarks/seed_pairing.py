@@ -28,15 +28,15 @@ import platform
 from pathlib import Path
 
 import numpy as np
-from view_f1 import load_scores
+from view_f1 import Scored, load_scores
 
 RESULTS = Path(__file__).resolve().parent / "results"
 COMMAND = ".venv/bin/python benchmarks/seed_pairing.py --report benchmarks/results/seed_pairing.md"
 
 
-def protocol_scores(path: Path, key: str) -> dict[int, float]:
+def protocol_scores(records: list[Scored], key: str) -> dict[int, float]:
     """seed -> F1 % on the protocol's view (view 0) of the runs under ``key``."""
-    return {s.seed: s.f1[0] for s in load_scores(path) if s.key == key}
+    return {s.seed: s.f1[0] for s in records if s.key == key}
 
 
 def machine_of(key: str, seed: int) -> str:
@@ -85,7 +85,8 @@ def main() -> None:
         f"joint10_2000/semi-{m}-p0.1:teacher" for m in ("qmt_gmf", "qmt", "gmf")
     ]
     scores = Path(args.scores)
-    baseline = protocol_scores(scores, args.baseline)
+    records = load_scores(scores)
+    baseline = protocol_scores(records, args.baseline)
     if len(baseline) < 3:
         raise SystemExit(f"{scores}: {args.baseline} has {len(baseline)} seeds; 3 at least")
     lines = [
@@ -96,14 +97,14 @@ def main() -> None:
         "|---|---|---|---|---|---|",
     ]
     for key in methods:
-        method = protocol_scores(scores, key)
+        method = protocol_scores(records, key)
         if len(set(method) & set(baseline)) < 3:
             raise SystemExit(f"{scores}: {key} shares fewer than 3 seeds with the baseline")
         lines.append(f"| `{key}` {pairing_row(method, baseline)}")
     lines += ["", "The same runs by the machine that trained them:", ""]
     lines += ["| runs | machine | seeds | mean F1 % |", "|---|---|---|---|"]
     for key in [args.baseline, *methods]:
-        lines += machine_rows(key, protocol_scores(scores, key))
+        lines += machine_rows(key, protocol_scores(records, key))
     print("\n".join(lines))
     if args.report:
         header = [
