@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -216,6 +218,31 @@ def test_a_file_failing_in_preprocessing_costs_only_its_row(tmp_path, monkeypatc
     block = {"path": np.array(paths), "epoch": np.zeros(3, np.int64), "visit": np.arange(3)}
     columns = prepare_block(block, num_points=64, base_seed=0, drop_walls=True, need_normals=True)
     assert list(columns["scan_id"]) == ["a", "c"]
+
+
+def test_a_process_that_cannot_import_open3d_fails_instead_of_skipping_good_files(tmp_path):
+    # A real poisoned process: open3d's native module initialises once per process, so an
+    # import after its modules left sys.modules fails, as every import does after a worker
+    # was interrupted in the middle of the first one (a Ray worker torn down mid-import).
+    path = write_scan(Scan("good", np.random.default_rng(3).normal(size=(300, 3))), str(tmp_path))
+    code = (
+        "import sys\n"
+        "import open3d\n"
+        "for name in [m for m in sys.modules if m.split('.')[0] == 'open3d']:\n"
+        "    del sys.modules[name]\n"
+        "from omnipq.distributed.data import prepare_row\n"
+        "try:\n"
+        f"    row = prepare_row({path!r}, 0, 64, 0, drop_walls=True, need_normals=True)\n"
+        "    print('ROW', row['ok'], row['error'])\n"
+        "except ImportError as error:\n"
+        "    print('RAISED', error)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    # The good file is not returned as a skipped row (nor counted as bad): the task fails,
+    # naming open3d, the native module's own error and the way out.
+    last = out.stdout.strip().splitlines()[-1]
+    assert last.startswith("RAISED open3d is installed but this process cannot import it"), last
+    assert "already registered" in last and "new process" in last
 
 
 @pytest.fixture(scope="module")

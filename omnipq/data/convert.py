@@ -161,6 +161,8 @@ def convert_scans(
             report.kept.append(error.source)
             written_from[scan.scan_id.casefold()] = (scan.scan_id, source)
             continue
+        except ImportError:  # open3d unusable: no input is to blame, and none would convert
+            raise
         except Exception as error:  # noqa: BLE001 - one bad input never ends a conversion
             log.warning("skipping %s: %s", source, error)
             report.skipped.append((source, str(error)))

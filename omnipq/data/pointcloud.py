@@ -8,6 +8,7 @@ Formats: whatever open3d reads (``.ply``, ``.pcd``, ``.xyz``, ``.xyzn``, ``.xyzr
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -29,9 +30,17 @@ def open3d():
     try:
         import open3d as o3d
     except ImportError as error:
+        if importlib.util.find_spec("open3d") is None:
+            raise ImportError(
+                "omnipq needs open3d to read point cloud files, estimate normals and subsample "
+                "scans: pip install 'open3d>=0.18' (it needs the system library libusb-1.0-0)"
+            ) from error
+        # Installed, yet it fails: typically its native module's first import in this
+        # process was interrupted (a worker torn down mid-import), and a native module
+        # cannot initialise twice, so no later import here can succeed.
         raise ImportError(
-            "omnipq needs open3d to read point cloud files, estimate normals and subsample "
-            "scans: pip install 'open3d>=0.18' (it needs the system library libusb-1.0-0)"
+            f"open3d is installed but this process cannot import it ({error}); if an earlier "
+            "import of it here was interrupted, only a new process can import it"
         ) from error
     return o3d
 

@@ -189,6 +189,11 @@ def prepare_row(
             scan = ensure_normals(scan)
         seed = scan_seed(base_seed, scan.scan_id, epoch)
         student, teacher = prepare_views(scan, num_points, seed)
+    # A missing or unusable dependency is the process's failure, not the file's: counted as
+    # bad files, it would skip every scan this worker reads (a worker torn down in the middle
+    # of open3d's first import raises ImportError for each of its remaining rows).
+    except ImportError:
+        raise
     # Any failure of one file (unreadable, a bad record, open3d's RuntimeError on degenerate
     # points, a MemoryError on a huge scan) costs that file only: counted, logged with its path.
     except Exception as error:  # noqa: BLE001
