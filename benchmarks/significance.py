@@ -3,7 +3,9 @@
 Each comparison tests one method's runs (one per seed) against a family of control runs:
 trainings with no unlabelled term, e.g. the EMA control and its reruns with other dropout
 masks (``joint10_2000_zero``) or another stream (``ema_control_restream``). Two designs,
-both exact (``omnipq.experiments.stats``):
+both exact up to ``MAX_RELABELLINGS`` relabellings (``omnipq.experiments.stats``) and
+beyond that tested on ``DRAWS`` of them drawn at random (marked "drawn"; its p-value
+within about 1e-4 of the exact one):
 
 - **unpaired**: every run exchangeable with every other; right where a seed fixes little
   (the joint grids, trained from a random initialisation: a rerun of one seed with other
@@ -49,8 +51,12 @@ from typing import NamedTuple
 import numpy as np
 from view_f1 import Scored, load_scores
 
-from omnipq.experiments.stats import Comparison, permutation_test, runs_needed
+from omnipq.experiments.stats import MAX_RELABELLINGS, Comparison, permutation_test, runs_needed
 
+# Relabellings drawn where a design has more than MAX_RELABELLINGS: 4 s of one core for
+# 13 runs against 19, whose exact test (347 million) takes 4 minutes; the p-values agreed
+# to 5e-5 and the bounds to 0.001 points.
+DRAWS = 10_000_000
 RESULTS = Path(__file__).resolve().parent / "results"
 VIEWS = {"protocol view": lambda f1: f1[0], "mean of views": lambda f1: float(np.mean(f1))}
 
@@ -208,8 +214,8 @@ def compare(
                     view,
                     len(t),
                     len(c),
-                    permutation_test(t, c, level=level),
-                    permutation_test(t, c, t_seeds, c_seeds, level=level),
+                    permutation_test(t, c, level=level, draws=DRAWS),
+                    permutation_test(t, c, t_seeds, c_seeds, level=level, draws=DRAWS),
                     paired,
                 )
             )
@@ -224,7 +230,8 @@ def _p(value: float) -> str:
 
 def _design(result: Comparison) -> str:
     bound = "none" if result.lower_bound == float("-inf") else f"{result.lower_bound:+.1f}"
-    return f"{_p(result.p_value)} | {bound} | {_p(result.smallest_p)}"
+    drawn = f" ({result.draws / 1e6:g} M drawn)" if result.draws else ""
+    return f"{_p(result.p_value)} | {bound} | {_p(result.smallest_p)}{drawn}"
 
 
 def markdown(rows: list[Row], level: float) -> str:
@@ -292,7 +299,11 @@ def report(path: Path, level: float) -> None:
         "term (`benchmarks/significance.py`, `omnipq/experiments/stats.py`; what each design",
         "assumes is in the script's docstring). Gain: mean difference in F1 points; p: one-sided,",
         'of "no gain"; bound: the lower confidence bound of the gain; smallest p: the smallest',
-        "p-value the design has at all. None is adjusted for the number of tests: with this",
+        "p-value the design has at all. A design of more than "
+        f"{MAX_RELABELLINGS / 1e6:.0f} million relabellings",
+        f'is tested on {DRAWS / 1e6:.0f} million drawn at random ("drawn"): its p is then a Monte',
+        "Carlo estimate, within about 1e-4 of the exact one, and its smallest p that of the",
+        "draws. None is adjusted for the number of tests: with this",
         "many, some p-values below 0.05 are expected by chance alone, even if no method did",
         "anything.",
         "",

@@ -178,6 +178,48 @@ def test_a_design_of_millions_of_relabellings_is_enumerated_whole():
     assert permutation_test(treated, control, margin=result.lower_bound - 1e-6).p_value <= 0.05
 
 
+@pytest.mark.parametrize("paired", [False, True])
+def test_drawn_relabellings_estimate_the_exact_test(paired):
+    # 8 against 10 (C(18, 8) = 43758), or by seed (3 per seed, 6 seeds: 3^6 = 729 of them,
+    # relabellings only within a seed): tested on draws, against the exact enumeration.
+    rng = np.random.default_rng(11)
+    treated, control = rng.normal(27.0, 4.0, 8), rng.normal(25.0, 4.0, 10)
+    strata = ()
+    if paired:
+        treated, control = rng.normal(27.0, 4.0, 6), rng.normal(25.0, 4.0, 12)
+        strata = (list(range(6)), [s for s in range(6) for _ in range(2)])
+    exact = permutation_test(treated, control, *strata)
+    draws = 200_000
+    drawn = permutation_test(treated, control, *strata, draws=draws, seed=5, exact_up_to=0)
+    assert drawn.draws == draws and exact.draws == 0
+    assert drawn.num_relabellings == exact.num_relabellings
+    assert drawn.smallest_p == pytest.approx(1 / (draws + 1))
+    se = math.sqrt(exact.p_value * (1 - exact.p_value) / draws)
+    assert abs(drawn.p_value - exact.p_value) < 5 * se + 1 / draws
+    # The bound inverts the drawn test itself (same seed, same draws) ...
+    shifted = dict(draws=draws, seed=5, exact_up_to=0)
+    above = permutation_test(treated, control, *strata, margin=drawn.lower_bound + 1e-6, **shifted)
+    below = permutation_test(treated, control, *strata, margin=drawn.lower_bound - 1e-6, **shifted)
+    assert above.p_value > 0.05 >= below.p_value
+    # ... and is near the exact bound (a quantile of the shifts, estimated from 200000 draws).
+    assert drawn.lower_bound == pytest.approx(exact.lower_bound, abs=0.1)
+    again = permutation_test(treated, control, *strata, draws=draws, seed=5, exact_up_to=0)
+    assert again == drawn
+
+
+def test_a_design_past_the_cap_is_drawn_only_when_asked():
+    # 14 runs against 19: C(33, 14) = 818809200 relabellings, more than are enumerated.
+    rng = np.random.default_rng(4)
+    treated, control = rng.normal(27.0, 4.0, 14), rng.normal(25.0, 4.0, 19)
+    with pytest.raises(ValueError, match="ask for draws"):
+        permutation_test(treated, control)
+    result = permutation_test(treated, control, draws=100_000)
+    assert result.num_relabellings == math.comb(33, 14) and result.draws == 100_000
+    # The t-test's p is close to a permutation test's on normal runs this many.
+    t_p = scipy_stats.ttest_ind(treated, control, alternative="greater").pvalue
+    assert result.p_value == pytest.approx(t_p, abs=0.02)
+
+
 def test_a_design_too_small_for_the_level_has_no_lower_bound():
     # 2 against 2: 6 relabellings, so no p-value reaches 0.05.
     result = permutation_test([10.0, 11.0], [0.0, 1.0])

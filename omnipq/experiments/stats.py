@@ -9,6 +9,12 @@ observed one. The p-value counts the relabellings whose mean difference is at le
 observed one, over all of them (exact), so it cannot be smaller than one over their number:
 ``Comparison.smallest_p`` says what the design can show at all.
 
+A design with more relabellings than can be enumerated (:data:`MAX_RELABELLINGS`; 14 runs
+against 19 are 819 million) is tested on ``draws`` relabellings drawn at random, when the
+caller asks for it: the observed labelling counted as one more, p = (1 + reached) / (1 +
+draws) is a valid p-value of its own (never below the exact one's chance level), within
+about sqrt(p (1 - p) / draws) of the exact one.
+
 ``strata`` restricts the relabellings to runs of one seed (a seed fixes a training's
 initial weights and its labelled batches, which both runs of a pair share): the test of a
 seed-paired design. Without strata every run is exchangeable with every other.
@@ -30,7 +36,8 @@ import numpy as np
 # arithmetic may differ in the last bits; a relabelling within this of the observed
 # statistic counts as reaching it (ties count towards the p-value, the conservative side).
 TIE_TOLERANCE = 1e-9
-# Relabellings enumerated at most; a design with more is an error, not a silent sample.
+# Relabellings enumerated at most; a design with more is an error unless the caller asks
+# for a sample of ``draws`` of them (never a silent one: ``Comparison.draws`` says so).
 # They are streamed in blocks of about CHUNK; what is held beside a block is each stratum's
 # choices (the largest one's a chunk at a time) and, for the bound, the K = (1 - level) R
 # smallest shifts (120 MB at the cap and level 0.95), so the cap bounds mostly the time:
@@ -51,6 +58,8 @@ class Comparison(NamedTuple):
     lower_bound: the one-sided confidence bound at ``level``: the smallest shift of the
         treated runs the test does not reject (-inf where ``smallest_p`` > 1 - level:
         the design rejects no shift at all).
+    draws: 0 where every relabelling was counted; else how many were drawn at random (the
+        p-value and the bound are then Monte Carlo estimates, ``smallest_p`` 1 / (draws + 1)).
     """
 
     difference: float
@@ -58,6 +67,7 @@ class Comparison(NamedTuple):
     smallest_p: float
     num_relabellings: int
     lower_bound: float
+    draws: int = 0
 
 
 class _Relabellings(NamedTuple):
@@ -146,6 +156,34 @@ def _relabellings(
             )
 
 
+def _drawn(
+    values: np.ndarray, treated: np.ndarray, strata: np.ndarray, draws: int, seed: int
+) -> Iterator[_Relabellings]:
+    """The observed labelling, then ``draws`` relabellings drawn uniformly at random (each
+    stratum's k treated runs a uniform choice of its n, independently), in blocks.
+
+    values: (N,) scores; treated: (N,) bool; strata: (N,) labels.
+    """
+    yield _Relabellings(np.array([values[treated].sum()]), np.array([int(treated.sum())]))
+    rng = np.random.default_rng(seed)
+    groups = []
+    for label in np.unique(strata):
+        inside = strata == label
+        k = int(treated[inside].sum())
+        if k > 0:
+            groups.append((values[inside], treated[inside].astype(np.int64), k))
+    rows = max(1, CHUNK // len(values))
+    for start in range(0, draws, rows):
+        size = min(rows, draws - start)
+        sums, kept = np.zeros(size), np.zeros(size, dtype=np.int64)
+        for members, was_treated, k in groups:
+            # The k smallest of n uniform keys are a uniform choice of k of the n runs.
+            pick = np.argpartition(rng.random((size, len(members))), k - 1, axis=1)[:, :k]
+            sums += members[pick].sum(axis=1)
+            kept += was_treated[pick].sum(axis=1)
+        yield _Relabellings(sums, kept)
+
+
 def _count(treated: np.ndarray, strata: np.ndarray) -> int:
     """The number of relabellings: the product over strata of C(n, k)."""
     count = 1
@@ -162,6 +200,9 @@ def permutation_test(
     control_strata: Sequence[object] | None = None,
     margin: float = 0.0,
     level: float = 0.95,
+    draws: int | None = None,
+    seed: int = 0,
+    exact_up_to: int | None = None,
 ) -> Comparison:
     """Exact one-sided permutation test of mean(treated) - mean(control) > ``margin``.
 
@@ -172,6 +213,9 @@ def permutation_test(
     margin: the gain tested for (the claim "beats the baseline by at least 5 F1 points" is
     margin 5): the treated runs are shifted down by it before the test.
     level: the confidence of ``lower_bound``.
+    draws: a design with more than ``exact_up_to`` relabellings (default
+        :data:`MAX_RELABELLINGS`) is tested on this many drawn with ``seed``; None: such a
+        design is a ValueError.
 
     With the numbers of treated and control runs and the sum of all runs fixed, the mean
     difference rises with the treated runs' sum, so that sum is the statistic counted.
@@ -194,29 +238,45 @@ def permutation_test(
         strata = np.array([index[label] for label in labels], dtype=np.int64)
     is_treated = np.concatenate([np.ones(t.size, bool), np.zeros(c.size, bool)])
     count = _count(is_treated, strata)
-    if count > MAX_RELABELLINGS:
-        raise ValueError(f"{count} relabellings is more than the {MAX_RELABELLINGS} enumerated")
     values = np.concatenate([t, c])
+    limit = MAX_RELABELLINGS if exact_up_to is None else exact_up_to
+    if count <= limit:
+        total, drawn = count, 0
+        relabellings = _relabellings(values, is_treated, strata)
+    elif draws is None:
+        raise ValueError(
+            f"{count} relabellings is more than the {limit} enumerated (ask for draws)"
+        )
+    else:
+        total, drawn = draws + 1, draws
+        relabellings = _drawn(values, is_treated, strata, draws, seed)
     observed = float(t.sum())
     scale = max(1.0, float(np.abs(values).sum()))
     alpha = round(1.0 - level, 12)  # 1 - 0.9 is 0.09999999999999998 in floats
-    need = math.floor(alpha * count + 1e-9)  # K: relabellings past the observed one
-    reached_count, smallest = 0, np.empty(0)
-    for r in _relabellings(values, is_treated, strata):
+    need = math.floor(alpha * total + 1e-9)
+    reached_count, always, smallest = 0, 0, np.empty(0)
+    for r in relabellings:
         # Shifting the treated runs down by d takes kept * d from relabelling r's sum and
         # T * d from the observed sum: r reaches the observed statistic at shift d when
         # sums - kept * d >= observed - T * d.
         reached = r.sums - r.kept * margin >= observed - t.size * margin - TIE_TOLERANCE * scale
         reached_count += int(np.count_nonzero(reached))
+        always += int(np.count_nonzero(r.kept == t.size))
         if need > 0:
             smallest = _smallest(np.concatenate([smallest, _shifts(r, observed, t.size)]), need)
-    # The K-th smallest shift; -inf where even the observed labels alone have p > alpha.
+    # The relabellings that keep every treated run (the observed one; drawn, it may come up
+    # again) reach the statistic at every shift, so p(d) = (always + #{d_r <= d}) / total
+    # and the bound is the K-th smallest shift, K = floor(alpha total) - always + 1 (exact:
+    # K = floor(alpha R)); -inf where even those alone have p > alpha.
+    k = need - always + 1
+    bound = float(np.partition(smallest, k - 1)[k - 1]) if 1 <= k <= smallest.size else -math.inf
     return Comparison(
         difference=float(t.mean() - c.mean()),
-        p_value=reached_count / count,
-        smallest_p=1.0 / count,
+        p_value=reached_count / total,
+        smallest_p=1.0 / total,
         num_relabellings=count,
-        lower_bound=float(smallest.max()) if need > 0 else float("-inf"),
+        lower_bound=bound,
+        draws=drawn,
     )
 
 
