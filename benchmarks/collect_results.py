@@ -15,7 +15,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 SECTIONS = [
     ("claims", "Where the paper's claims stand (the summary of the sections below)"),
-    ("significance", "How sure: exact permutation tests of the methods against their controls"),
+    ("significance", "How sure: permutation tests of the methods against their controls"),
+    ("drawn_vs_exact", "Drawn relabellings against the exact permutation test"),
     ("seed_pairing", "Does a seed's method run follow its baseline run (joint10_2000)?"),
     ("semi", "Semi- and omni-supervised experiments (grid long10: 3000-step pretraining, 5-100 %)"),
     ("long10_analysis", "What the long10 grid shows"),

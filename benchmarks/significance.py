@@ -53,9 +53,10 @@ from view_f1 import Scored, load_scores
 
 from omnipq.experiments.stats import MAX_RELABELLINGS, Comparison, permutation_test, runs_needed
 
-# Relabellings drawn where a design has more than MAX_RELABELLINGS: 4 s of one core for
-# 13 runs against 19, whose exact test (347 million) takes 4 minutes; the p-values agreed
-# to 5e-5 and the bounds to 0.001 points.
+# Relabellings drawn where a design has more than MAX_RELABELLINGS. On the main claim's
+# scores (results/drawn_vs_exact.md: 12 runs against 19, 141 million relabellings) 10
+# million draws took 5-6 s against the exact test's 133 s, and their p-values were within
+# 7e-5 of the exact one (about one Monte Carlo s.e.) and their bounds within 0.001 points.
 DRAWS = 10_000_000
 RESULTS = Path(__file__).resolve().parent / "results"
 VIEWS = {"protocol view": lambda f1: f1[0], "mean of views": lambda f1: float(np.mean(f1))}
