@@ -204,7 +204,8 @@ def permutation_test(
     seed: int = 0,
     exact_up_to: int | None = None,
 ) -> Comparison:
-    """Exact one-sided permutation test of mean(treated) - mean(control) > ``margin``.
+    """One-sided permutation test of mean(treated) - mean(control) > ``margin``: exact, or
+    on ``draws`` random relabellings past ``exact_up_to``.
 
     treated: (T,) one score per run of the method; control: (C,) one per control run.
     treated_strata, control_strata: (T,), (C,) the stratum (seed) of each run, both or
