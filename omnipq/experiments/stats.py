@@ -107,6 +107,20 @@ def _whole(members: np.ndarray, was_treated: np.ndarray, k: int) -> _Relabelling
     )
 
 
+def _strata_groups(
+    values: np.ndarray, treated: np.ndarray, strata: np.ndarray
+) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    """(members' values, members' 0/1 treated, k) of each stratum with k > 0 treated runs
+    (a stratum with none has one relabelling, the empty choice, adding 0 to every sum)."""
+    groups = []
+    for label in np.unique(strata):
+        inside = strata == label
+        k = int(treated[inside].sum())
+        if k > 0:
+            groups.append((values[inside], treated[inside].astype(np.int64), k))
+    return groups
+
+
 def _relabellings(
     values: np.ndarray, treated: np.ndarray, strata: np.ndarray
 ) -> Iterator[_Relabellings]:
@@ -118,12 +132,7 @@ def _relabellings(
     choices is streamed in chunks; every other is held whole (each has at most the square
     root of the cap's choices), and their product, the rest, is decoded from its flat index
     a block at a time, so neither is ever held in full."""
-    groups = []
-    for label in np.unique(strata):
-        inside = strata == label
-        k = int(treated[inside].sum())
-        if k > 0:  # k == 0: one relabelling, the empty choice, adding 0 to every sum
-            groups.append((values[inside], treated[inside].astype(np.int64), k))
+    groups = _strata_groups(values, treated, strata)
     if not groups:
         yield _Relabellings(np.zeros(1), np.zeros(1, dtype=np.int64))
         return
@@ -166,12 +175,7 @@ def _drawn(
     """
     yield _Relabellings(np.array([values[treated].sum()]), np.array([int(treated.sum())]))
     rng = np.random.default_rng(seed)
-    groups = []
-    for label in np.unique(strata):
-        inside = strata == label
-        k = int(treated[inside].sum())
-        if k > 0:
-            groups.append((values[inside], treated[inside].astype(np.int64), k))
+    groups = _strata_groups(values, treated, strata)
     rows = max(1, CHUNK // len(values))
     for start in range(0, draws, rows):
         size = min(rows, draws - start)
