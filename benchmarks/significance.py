@@ -54,8 +54,8 @@ from view_f1 import Scored, load_scores
 from omnipq.experiments.stats import MAX_RELABELLINGS, Comparison, permutation_test, runs_needed
 
 # Relabellings drawn where a design has more than MAX_RELABELLINGS. On the main claim's
-# scores (results/drawn_vs_exact.md: 12 runs against 19, 141 million relabellings) 10
-# million draws took 5-6 s against the exact test's 133 s, and their p-values were within
+# scores (results/drawn_vs_exact.md: 12 runs against 20, 225 million relabellings) 10
+# million draws took 3-4 s against the exact test's 147 s, and their p-values were within
 # 7e-5 of the exact one (about one Monte Carlo s.e.) and their bounds within 0.001 points.
 DRAWS = 10_000_000
 RESULTS = Path(__file__).resolve().parent / "results"
