@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from omnipq.experiments import (
+    CONTROL_STUDENT_BASELINE,
     Cell,
     cell_lock,
     cell_overrides,
@@ -336,6 +337,9 @@ def test_a_row_without_a_baseline_cell_pairs_with_the_controls_student():
     section = text.split("Difference to the supervised baseline")[1].split("\n\n")[1]
     # only qmt_gmf: the restream cell pairs with the control itself (the noise row)
     assert section.splitlines()[2:] == ["| 10 % | qmt_gmf | s0: +1.0, s1: -1.0 | +0.0 |"]
+    # The plot draws that student as the baseline: the median of its 0.32 and 0.22.
+    [(n, medians)] = common_seed_medians(table, spec).values()
+    assert n == 2 and medians[CONTROL_STUDENT_BASELINE] == pytest.approx(0.27)
     # with a baseline cell of its own, that one is the reference
     own = summarize(
         [
@@ -348,6 +352,7 @@ def test_a_row_without_a_baseline_cell_pairs_with_the_controls_student():
     text = markdown_tables(own, spec)
     assert "Difference to the baseline" in text
     assert "Difference to the supervised baseline" not in text
+    assert CONTROL_STUDENT_BASELINE not in common_seed_medians(own, spec)["0.1"][1]
 
 
 def test_transforms_ablation_is_paired_with_its_unaugmented_control():

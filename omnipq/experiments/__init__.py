@@ -52,6 +52,7 @@ from omnipq.experiments.runner import (
     run_experiment,
 )
 from omnipq.experiments.summary import (
+    CONTROL_STUDENT_BASELINE,
     common_seed_medians,
     final_f1,
     load_results,
@@ -63,6 +64,7 @@ from omnipq.experiments.summary import (
 
 __all__ = [
     "ABLATIONS",
+    "CONTROL_STUDENT_BASELINE",
     "GROWN_REFIT",
     "MATCHED_CONTROLS",
     "METHODS",

@@ -355,12 +355,19 @@ def _omni_against_labelled_only_student(table: dict) -> list[str]:
     ]
 
 
+#: The plot's name for the EMA control's student where a row has no supervised cell: that
+#: student is the supervised training itself (see ``_against_the_controls_student``).
+CONTROL_STUDENT_BASELINE = "baseline (ema_control student)"
+
+
 def common_seed_medians(table: dict, spec: GridSpec) -> dict[str, tuple[int, dict[str, float]]]:
     """Per label fraction: (n, {method: median F1 over the n seeds that every method of the
-    row has}), with each control that ran on those n seeds too. A median over other seeds
+    row has}), with each control that ran on those n seeds too, and, in a row without a
+    supervised cell, the EMA control's student as the baseline. A median over other seeds
     than its neighbours' compares seeds, not methods: the pretrained checkpoints of two
     seeds differ by up to 12 points at 10 %."""
     out = {}
+    students = table.get("student", {}).get("by_seed", {})
     for key, row in table.get("by_seed", {}).items():
         per_method = {m: row[table_key(m)] for m in spec.methods if row.get(table_key(m))}
         if not per_method:
@@ -368,6 +375,9 @@ def common_seed_medians(table: dict, spec: GridSpec) -> dict[str, tuple[int, dic
         seeds = set.intersection(*(set(v) for v in per_method.values()))
         if seeds:
             per_method |= {c: row[c] for c in spec.controls if seeds <= set(row.get(c, {}))}
+            control_student = students.get(key, {}).get("ema_control", {})
+            if "baseline" not in row and seeds <= set(control_student):
+                per_method[CONTROL_STUDENT_BASELINE] = control_student
             medians = {m: statistics.median(v[s] for s in seeds) for m, v in per_method.items()}
             out[key] = (len(seeds), medians)
     return out
@@ -382,7 +392,7 @@ def plot_fractions(table: dict, spec: GridSpec, path: Path) -> None:
     rows = common_seed_medians(table, spec)
     fractions = sorted(rows, key=float)
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    for method in _columns(spec):
+    for method in (*_columns(spec), CONTROL_STUDENT_BASELINE):
         keys = [k for k in fractions if method in rows[k][1]]
         if keys:
             xs = [100 * float(k) for k in keys]
@@ -399,6 +409,7 @@ def plot_fractions(table: dict, spec: GridSpec, path: Path) -> None:
             ha="center",
             fontsize=7,
         )
+    ax.margins(y=0.12)  # room under the lowest point for the n= labels
     # Log scale: the paper's fractions (5 to 100 %) spread evenly.
     ax.set_xscale("log")
     ax.set_xticks([100 * float(k) for k in fractions], [f"{100 * float(k):g}" for k in fractions])
