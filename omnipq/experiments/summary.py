@@ -299,17 +299,23 @@ def markdown_tables(table: dict, spec: GridSpec) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _control_student_baselines(table: dict) -> dict[str, dict[str, float]]:
+    """{fraction key: {seed: F1}} of the EMA control's student, in each row without a
+    supervised cell: there that student is the baseline (the supervised training itself)."""
+    students = table.get("student", {}).get("by_seed", {})
+    return {
+        key: students.get(key, {}).get("ema_control", {})
+        for key, row in table.get("by_seed", {}).items()
+        if "baseline" not in row
+    }
+
+
 def _against_the_controls_student(table: dict) -> list[str]:
     """Markdown lines: each method paired with the EMA control's student, in a fraction row
     without a supervised baseline cell. That student is the baseline's training itself (its
     EMA teacher never feeds back, ``test_supervised_ema_is_the_supervised_student_with_an_
     ema_teacher``), so this is the issue's comparison with the supervised baseline."""
-    students = table["student"].get("by_seed", {})
-    reference = {
-        key: students.get(key, {}).get("ema_control", {})
-        for key, row in table.get("by_seed", {}).items()
-        if "baseline" not in row
-    }
+    reference = _control_student_baselines(table)
     paired = [
         (key, method, diffs)
         for key, method, diffs in paired_differences(table, "ema_control", reference_f1=reference)
@@ -356,7 +362,7 @@ def _omni_against_labelled_only_student(table: dict) -> list[str]:
 
 
 #: The plot's name for the EMA control's student where a row has no supervised cell: that
-#: student is the supervised training itself (see ``_against_the_controls_student``).
+#: student is the supervised training itself (``_control_student_baselines``).
 CONTROL_STUDENT_BASELINE = "baseline (ema_control student)"
 
 
@@ -367,7 +373,7 @@ def common_seed_medians(table: dict, spec: GridSpec) -> dict[str, tuple[int, dic
     than its neighbours' compares seeds, not methods: the pretrained checkpoints of two
     seeds differ by up to 12 points at 10 %."""
     out = {}
-    students = table.get("student", {}).get("by_seed", {})
+    control_students = _control_student_baselines(table)
     for key, row in table.get("by_seed", {}).items():
         per_method = {m: row[table_key(m)] for m in spec.methods if row.get(table_key(m))}
         if not per_method:
@@ -375,8 +381,8 @@ def common_seed_medians(table: dict, spec: GridSpec) -> dict[str, tuple[int, dic
         seeds = set.intersection(*(set(v) for v in per_method.values()))
         if seeds:
             per_method |= {c: row[c] for c in spec.controls if seeds <= set(row.get(c, {}))}
-            control_student = students.get(key, {}).get("ema_control", {})
-            if "baseline" not in row and seeds <= set(control_student):
+            control_student = control_students.get(key, {})
+            if seeds <= set(control_student):  # seeds is not empty here
                 per_method[CONTROL_STUDENT_BASELINE] = control_student
             medians = {m: statistics.median(v[s] for s in seeds) for m, v in per_method.items()}
             out[key] = (len(seeds), medians)
